@@ -27,6 +27,11 @@ def _inject():
 @bp.route("/login", methods=["GET", "POST"])
 def login():
     error = None
+    wait_s = security.admin_login_wait_s() if request.method == "POST" else 0
+    if wait_s:
+        error = f"Too many wrong passwords from this address. Please wait {wait_s} s and try again."
+        page = render_template("admin/login.html", error=error, enabled=security.admin_enabled())
+        return page, 429, {"Retry-After": str(wait_s)}
     if request.method == "POST":
         if not security.admin_enabled():
             error = "Admin sign-in is off: set ADMIN_PASSWORD in the environment and restart the app."
@@ -40,6 +45,7 @@ def login():
                 nxt = url_for("admin.dashboard")
             return redirect(nxt, 303)
         else:
+            security.record_admin_login_failure()
             error = "That password is not right."
     return render_template("admin/login.html", error=error, enabled=security.admin_enabled()), (401 if error else 200)
 

@@ -7,6 +7,8 @@
 - ``publish --kind rank|describe [--workers N]``.
 - ``export --out DIR [--region NAME]``.
 - ``invite WORKER_ID...``: print self-hosted invite links.
+- ``reconcile --platform prolific|mturk [--task ID...]``: check stored answers against the
+  platform's submissions and flag those that do not hold up (``annotation_ui.reconcile``).
 """
 
 from __future__ import annotations
@@ -115,6 +117,38 @@ def register(app) -> None:
         finally:
             s.close()
         click.echo(f"Wrote {counts['judgements']:,} judgements and {counts['descriptions']:,} descriptions to {out_dir}.")
+
+    @app.cli.command("reconcile")
+    @click.option("--platform", type=click.Choice(["prolific", "mturk"]), required=True)
+    @click.option("--task", "task_ids", multiple=True,
+                  help="Prolific study id or MTurk HIT id (repeat; default: every one stored answers came from)")
+    @click.option("--production", is_flag=True, help="MTurk: the production requester API (default: the sandbox)")
+    def reconcile_cmd(platform, task_ids, production):
+        """Compare stored answers with the platform's submissions; flag forged or unknown ones for review."""
+        from . import reconcile as rec
+        from .platforms.base import PlatformConfigError
+
+        s = _session()
+        try:
+            ids = list(task_ids) or rec.task_ids_of(s, platform)
+            if platform == "prolific":
+                from .platforms.prolific import ProlificClient
+
+                client = ProlificClient()  # PROLIFIC_TOKEN from the environment
+            else:
+                from .platforms.mturk import MTurkRequester
+
+                client = MTurkRequester(production=production)
+            out = rec.reconcile(s, platform, client, ids)
+            s.commit()
+        except (ValueError, PlatformConfigError) as e:
+            click.echo(f"error: {e}", err=True)
+            sys.exit(2)
+        finally:
+            s.close()
+        for outcome, ext_ids in out.items():
+            shown = ", ".join(ext_ids[:5]) + (f" (and {len(ext_ids) - 5:,} more)" if len(ext_ids) > 5 else "")
+            click.echo(f"{outcome}: {len(ext_ids):,}" + (f"  {shown}" if ext_ids and outcome != "matched" else ""))
 
     @app.cli.command("invite")
     @click.argument("worker_ids", nargs=-1, required=True)

@@ -310,8 +310,9 @@ def add_slot(s: Session, item: Item, batch_id: int | None) -> Assignment:
 def gold_from_consensus(s: Session, *, region: str, min_votes: int = 3) -> int:
     """Promote ranking pairs whose approved judgements all agree (no ties) to qualification gold.
 
-    The pairs stage writes no gold answers; this bootstraps them from the crowd
-    itself, as many crowd pipelines do. Returns how many gold pairs were added.
+    The pairs stage proposes gold from OSM facts (or takes the requester's own);
+    this adds gold the crowd itself agrees on, as many crowd pipelines do.
+    Returns how many gold pairs were added.
     """
     from .models import Submission
 

@@ -24,9 +24,6 @@ TICKET_SALT = "talk2nav.ticket.v1"
 CSRF_SALT = "talk2nav.csrf.v1"
 CSRF_MAX_AGE_S = 24 * 3600
 
-MTURK_HOSTS = ("https://www.mturk.com", "https://workersandbox.mturk.com")
-PROLIFIC_HOSTS = ("https://app.prolific.com",)
-
 
 class CSRFError(Exception):
     pass
@@ -95,6 +92,33 @@ def check_admin_password(given: str | None) -> bool:
     return hmac.compare_digest(given.encode("utf-8"), want.encode("utf-8"))
 
 
+def _login_failures() -> tuple[dict, str, float, float]:
+    book = current_app.extensions.setdefault("t2n_login_failures", {})
+    window = float(current_app.config["ADMIN_LOGIN_WINDOW_S"])
+    now = time.monotonic()
+    key = request.remote_addr or "?"
+    # Drop what left the window, so the book stays small.
+    for k in [k for k, times in book.items() if not times or now - times[-1] > window]:
+        del book[k]
+    return book, key, now, window
+
+
+def admin_login_wait_s() -> int:
+    """Return the seconds this client must wait before another admin sign-in (0: may try now)."""
+    book, key, now, window = _login_failures()
+    recent = [t for t in book.get(key, []) if now - t <= window]
+    if len(recent) < int(current_app.config["ADMIN_LOGIN_MAX_FAILURES"]):
+        return 0
+    return max(1, int(window - (now - recent[0]) + 0.999))
+
+
+def record_admin_login_failure() -> None:
+    book, key, now, window = _login_failures()
+    times = [t for t in book.get(key, []) if now - t <= window]
+    times.append(now)
+    book[key] = times[-int(current_app.config["ADMIN_LOGIN_MAX_FAILURES"]):]
+
+
 def admin_csrf() -> str:
     if "admin_nonce" not in session:
         session["admin_nonce"] = secrets.token_urlsafe(16)
@@ -126,19 +150,17 @@ def admin_required(view):
 
 
 # -- headers ------------------------------------------------------------------------
-def content_security_policy(config) -> str:
-    """Return the CSP: no inline script, only our own origin, framed only by the platforms in use."""
-    from .settings import platforms_in_use
+def content_security_policy(config, platforms=()) -> str:
+    """Return the CSP: no inline script, only our own origin, framed only by the platforms in use.
 
-    platforms = platforms_in_use(config)
+    ``platforms`` are the configured :class:`~annotation_ui.platforms.base.CrowdPlatform`
+    objects; each names the origins that may frame us and those its hand-off goes to.
+    """
     ancestors = ["'self'"]
     form_action = ["'self'"]
-    if "mturk" in platforms:
-        ancestors += list(MTURK_HOSTS)
-        form_action += list(MTURK_HOSTS)
-    if "prolific" in platforms:
-        # The completion redirect follows a form post; form-action governs it.
-        form_action += list(PROLIFIC_HOSTS)
+    for p in platforms:
+        ancestors += [o for o in p.frame_ancestors if o not in ancestors]
+        form_action += [o for o in p.form_targets if o not in form_action]
     img = ["'self'", "data:", "blob:"]
     tile = config.get("TILE_URL")
     if tile:
@@ -165,7 +187,8 @@ def content_security_policy(config) -> str:
 def add_security_headers(response):
     cfg = current_app.config
     if "t2n_csp" not in current_app.extensions:
-        current_app.extensions["t2n_csp"] = content_security_policy(cfg)
+        platforms = current_app.extensions.get("t2n_platforms", {}).values()
+        current_app.extensions["t2n_csp"] = content_security_policy(cfg, platforms)
     response.headers["Content-Security-Policy"] = current_app.extensions["t2n_csp"]
     response.headers["X-Content-Type-Options"] = "nosniff"
     # Worker URLs carry tickets: never leak them in a Referer.

@@ -62,6 +62,11 @@ DEFAULTS: dict[str, object] = {
     "SIMULATED_WORKER_PREFIX": "sim-",
     # Admin: ADMIN_PASSWORD comes from the environment; unset, admin login is disabled.
     "ADMIN_PASSWORD": None,
+    # Failed admin sign-ins allowed per client address in a sliding window; beyond
+    # them the login answers 429 until the window has passed. Counted per app
+    # process (gunicorn workers each count), so the real bound is N workers x this.
+    "ADMIN_LOGIN_MAX_FAILURES": 5,
+    "ADMIN_LOGIN_WINDOW_S": 300,
     "SESSION_COOKIE_HTTPONLY": True,
     "SESSION_COOKIE_SAMESITE": "Lax",
     "MAX_CONTENT_LENGTH": 256 * 1024,

@@ -16,6 +16,16 @@ image the app serves on the left) alternates a, b, a, b over the shuffled task
 list, so left/right is exactly balanced (counts differ by at most one). Output is
 deterministic for a seed. The file is the task table the annotation app imports
 (docs/ARTIFACTS.md, ``pairs/tasks.jsonl``).
+
+**Gold pairs** (the qualification test's known answers, ``gold`` = ``a``/``b``)
+are appended after the ``n`` task pairs and are never served as tasks. By
+default they are *OSM-contrast* pairs (``gold_source = "osm"``): one image sees
+a named shop, amenity or sight within ``gold_near_m`` metres inside its field of
+view, the other sees no POI at all within ``gold_far_m`` metres, and the first is
+the answer. They are proposals from map facts: trees or vans can hide a shop in
+real imagery, so review them (the admin qualification page shows them) or give
+your own with ``--gold FILE`` (JSONL of ``image_a``, ``image_b``, ``gold``;
+``gold_source = "requester"``), which replaces them.
 """
 
 from __future__ import annotations
@@ -23,9 +33,12 @@ from __future__ import annotations
 import hashlib
 import logging
 from dataclasses import dataclass
+from dataclasses import replace as dataclasses_replace
 from pathlib import Path
 
 import numpy as np
+
+from pipeline._errors import InputFileError
 
 from ._errors import TooFewImagesError
 
@@ -49,6 +62,9 @@ class PairsConfig:
     min_distance_m: float = 30.0
     min_route_gap: int = 3  # positions along a route
     criteria: tuple[str, ...] = CRITERIA
+    gold_n: int = 8  # OSM-contrast gold pairs for the qualification test (0: none)
+    gold_near_m: float = 25.0  # a "rich" view sees a named POI this close...
+    gold_far_m: float = 60.0  # ...a "plain" view sees no POI this close
 
 
 def _near_route_keys(node_ids: np.ndarray, sequences: list[dict], gap: int) -> np.ndarray:
@@ -125,6 +141,87 @@ def _sample_region(index, sequences, n_pairs: int, cfg: PairsConfig, rng: np.ran
     return np.asarray(out_i), np.asarray(out_j), None
 
 
+def pois_in_view(index, pois_lat, pois_lon, *, radius_m: float, fov_deg: float, chunk: int = 512) -> np.ndarray:
+    """Count the POIs within ``radius_m`` of each image and inside its field of view (``heading_deg`` +- fov/2)."""
+    from pipeline._geo import angle_diff_deg, bearing_deg, haversine_m
+
+    lat = index["lat"].to_numpy(float)
+    lon = index["lon"].to_numpy(float)
+    heading = index["heading_deg"].to_numpy(float)
+    out = np.zeros(len(lat), dtype=np.int64)
+    if not len(pois_lat):
+        return out
+    for s in range(0, len(lat), chunk):
+        la, lo, h = lat[s:s + chunk, None], lon[s:s + chunk, None], heading[s:s + chunk, None]  # (c, 1)
+        near = haversine_m(la, lo, pois_lat[None, :], pois_lon[None, :]) <= radius_m  # (c, P)
+        if fov_deg < 360:
+            near &= np.abs(angle_diff_deg(bearing_deg(la, lo, pois_lat[None, :], pois_lon[None, :]), h)) <= fov_deg / 2
+        out[s:s + chunk] = near.sum(axis=1)
+    return out
+
+
+def _read_pois(graph_dir: Path):
+    import geopandas as gpd
+
+    path = graph_dir / "pois.parquet"
+    if not path.is_file():
+        return None
+    pois = gpd.read_parquet(path)
+    pts = pois.geometry.representative_point()
+    return pois["name"].notna().to_numpy(), pts.y.to_numpy(float), pts.x.to_numpy(float)
+
+
+def osm_gold_pairs(index, sequences, pois, cfg: PairsConfig, rng: np.random.Generator, *, exclude: set,
+                   fov_deg: float) -> list[tuple[int, int]]:
+    """Return up to ``cfg.gold_n`` (rich, plain) row pairs: rich sees a named POI near, plain sees none far."""
+    named, plat, plon = pois
+    rich = np.flatnonzero(pois_in_view(index, plat[named], plon[named], radius_m=cfg.gold_near_m, fov_deg=fov_deg) > 0)
+    plain = np.flatnonzero(pois_in_view(index, plat, plon, radius_m=cfg.gold_far_m, fov_deg=fov_deg) == 0)
+    if not len(rich) or not len(plain):
+        return []
+    node = index["node_id"].to_numpy(np.int64)
+    near_keys = _near_route_keys(node, sequences, cfg.min_route_gap)
+    i, j = np.repeat(rich, len(plain)), np.tile(plain, len(rich))
+    ok, _ = _admissible(i, j, node, index["lat"].to_numpy(float), index["lon"].to_numpy(float), near_keys, cfg)
+    i, j = i[ok], j[ok]
+    out, used = [], set()
+    for k in rng.permutation(len(i)).tolist():
+        a, b = int(i[k]), int(j[k])
+        # Each image in at most one gold pair, and never a pair that is also a task.
+        if a in used or b in used or (min(a, b), max(a, b)) in exclude:
+            continue
+        used.update((a, b))
+        out.append((a, b))
+        if len(out) == cfg.gold_n:
+            break
+    return out
+
+
+def read_gold_file(path: str | Path, index_by_id: dict[str, dict]) -> list[dict]:
+    """Read requester gold labels (JSONL ``image_a``, ``image_b``, ``gold`` a|b|tie); check every line, report once."""
+    from pipeline._io import read_jsonl
+
+    rows = read_jsonl(path)
+    problems, out = [], []
+    for k, r in enumerate(rows, 1):
+        a, b, g = r.get("image_a"), r.get("image_b"), r.get("gold")
+        if g not in ("a", "b", "tie"):
+            problems.append(f"line {k}: gold must be 'a', 'b' or 'tie', got {g!r}")
+        missing = [x for x in (a, b) if x not in index_by_id]
+        if missing:
+            problems.append(f"line {k}: {missing[0]!r} is not a pano_id of the panos index")
+        if a == b and a is not None:
+            problems.append(f"line {k}: image_a and image_b are the same image {a!r}")
+        out.append(r)
+    if not rows:
+        problems.append("it holds no gold pairs")
+    if problems:
+        more = f" (and {len(problems) - 3:,} more)" if len(problems) > 3 else ""
+        msg = f"Gold file {str(path)!r}: " + "; ".join(problems[:3]) + more + "; fix it or leave out --gold."
+        raise InputFileError(msg)
+    return out
+
+
 def _allocate(n: int, sizes: list[int]) -> list[int]:
     """Split ``n`` pairs over regions in proportion to their within-region pair counts (largest remainder)."""
     w = np.array([s * (s - 1) / 2 for s in sizes], dtype=float)
@@ -144,8 +241,8 @@ def pair_id_for(region: str, unit: str, a: str, b: str) -> str:
 
 
 def sample_pairs(panos_dirs: list[str | Path], *, regions: list[str] | None = None,
-                 cfg: PairsConfig = PairsConfig()) -> tuple[list[dict], dict]:
-    """Return the task records for ``cfg.n`` pairs drawn from ``panos_dirs``, and a summary."""
+                 cfg: PairsConfig = PairsConfig(), gold_file: str | Path | None = None) -> tuple[list[dict], dict]:
+    """Return the task records for ``cfg.n`` pairs drawn from ``panos_dirs`` plus the gold pairs, and a summary."""
     from ._data import check_unit, load_index, load_sequences, region_of
 
     check_unit(cfg.unit)
@@ -167,29 +264,54 @@ def sample_pairs(panos_dirs: list[str | Path], *, regions: list[str] | None = No
                f"make at most {total_possible:,} pairs, fewer than the {cfg.n:,} asked; lower --n or add images.")
         raise TooFewImagesError(msg)
     rng = np.random.default_rng(cfg.seed)
-    records, admissible = [], {}
+    records, admissible, gold, task_keys = [], {}, [], {}
+
+    def record(region, ix, x, y, gold_answer=None, gold_source=None):
+        ids, rel = ix["pano_id"].to_numpy(), ix["image_rel"].to_numpy()
+        rec = {"pair_id": pair_id_for(region, cfg.unit, ids[x], ids[y]),
+               "image_a": str(ids[x]), "image_b": str(ids[y]), "path_a": str(rel[x]), "path_b": str(rel[y]),
+               "region": region, "unit": cfg.unit, "criteria": list(cfg.criteria), "left": None, "gold": gold_answer}
+        if gold_source:
+            rec["gold_source"] = gold_source
+        return rec
+
     for ix, seqs_dir, region, n_r in zip(indexes, panos_dirs, regions, _allocate(cfg.n, sizes)):
         if n_r == 0:
             continue
         i, j, n_ok = _sample_region(ix, load_sequences(seqs_dir), n_r, cfg, rng, region)
         admissible[region] = n_ok
+        task_keys[region] = {(min(x, y), max(x, y)) for x, y in zip(i.tolist(), j.tolist())}
         swap = rng.random(len(i)) < 0.5
         ia, ib = np.where(swap, j, i), np.where(swap, i, j)
-        ids, rel = ix["pano_id"].to_numpy(), ix["image_rel"].to_numpy()
-        for x, y in zip(ia.tolist(), ib.tolist()):
-            records.append({
-                "pair_id": pair_id_for(region, cfg.unit, ids[x], ids[y]),
-                "image_a": str(ids[x]), "image_b": str(ids[y]),
-                "path_a": str(rel[x]), "path_b": str(rel[y]),
-                "region": region, "unit": cfg.unit, "criteria": list(cfg.criteria),
-                "left": None, "gold": None,
-            })
+        records += [record(region, ix, x, y) for x, y in zip(ia.tolist(), ib.tolist())]
     order = rng.permutation(len(records))
     records = [records[k] for k in order]
+
+    if gold_file is not None:
+        by_id = {}
+        for ix, region in zip(indexes, regions):
+            by_id.update({pid: (region, ix, k) for k, pid in enumerate(ix["pano_id"].tolist())})
+        for g in read_gold_file(gold_file, by_id):
+            (region, ix, x), (_, _, y) = by_id[g["image_a"]], by_id[g["image_b"]]
+            gold.append(record(region, ix, x, y, g["gold"], "requester"))
+    elif cfg.gold_n > 0:
+        fov = 360.0 if cfg.unit == "panorama" else None
+        for ix, seqs_dir, region, n_g in zip(indexes, panos_dirs, regions, _allocate(cfg.gold_n, sizes)):
+            pois = _read_pois(Path(seqs_dir).parent / "graph") if n_g else None
+            if pois is None:
+                continue
+            fov_r = fov if fov is not None else float(ix["view_fov_deg"].iloc[0]) if "view_fov_deg" in ix else 90.0
+            pairs = osm_gold_pairs(ix, load_sequences(seqs_dir), pois, dataclasses_replace(cfg, gold_n=n_g), rng,
+                                   exclude=task_keys.get(region, set()), fov_deg=fov_r)
+            for rich, plain in pairs:
+                # The answer is whichever side the rich image lands on (a coin flip, like tasks).
+                gold.append(record(region, ix, rich, plain, "a", "osm") if rng.random() < 0.5
+                            else record(region, ix, plain, rich, "b", "osm"))
+    records += gold
     for k, rec in enumerate(records):
         rec["left"] = "a" if k % 2 == 0 else "b"
-    summary = {"n_pairs": len(records), "n_images": sum(sizes), "regions": dict(zip(regions, sizes)),
-               "admissible_pairs": admissible}
+    summary = {"n_pairs": len(records) - len(gold), "n_gold": len(gold), "n_images": sum(sizes),
+               "regions": dict(zip(regions, sizes)), "admissible_pairs": admissible}
     return records, summary
 
 
@@ -204,6 +326,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--unit", choices=["front", "panorama"], help="what a worker judges (default front view)")
     parser.add_argument("--min-distance-m", type=float, help="near-duplicate distance (default 30 m)")
     parser.add_argument("--min-route-gap", type=int, help="near-duplicate route positions (default 3)")
+    parser.add_argument("--gold", metavar="FILE",
+                        help="requester gold labels (JSONL: image_a, image_b, gold a|b|tie) instead of OSM-contrast gold")
+    parser.add_argument("--gold-n", type=int, help=f"OSM-contrast gold pairs to propose (default {PairsConfig.gold_n}; 0: none)")
 
 
 def config_for(regions: list[str] | None, section: str, cls, overrides: dict):
@@ -235,13 +360,18 @@ def run(args) -> int:
     regions = args.region or [region_of(p) for p in panos]
     cfg = config_for(regions, "pairs", PairsConfig, {
         "n": args.n, "seed": args.seed, "unit": args.unit,
-        "min_distance_m": args.min_distance_m, "min_route_gap": args.min_route_gap,
+        "min_distance_m": args.min_distance_m, "min_route_gap": args.min_route_gap, "gold_n": args.gold_n,
     })
     out = Path(args.out) if args.out else DATA_DIR / regions[0] / "pairs" / "tasks.jsonl"
-    records, summary = sample_pairs(panos, regions=regions, cfg=cfg)
+    records, summary = sample_pairs(panos, regions=regions, cfg=cfg, gold_file=args.gold)
     write_jsonl(out, records)
     adm = sum(v for v in summary["admissible_pairs"].values() if v is not None)
-    log.info("Sampled %s pairs from %s images in %d region(s) (%s views, %s admissible pairs, seed %d) -> %s",
-             f"{len(records):,}", f"{summary['n_images']:,}", len(summary["regions"]), cfg.unit,
+    gold = f"{summary['n_gold']:,} gold pairs ({'requester' if args.gold else 'OSM contrast'})"
+    log.info("Sampled %s pairs and %s from %s images in %d region(s) (%s views, %s admissible pairs, seed %d) -> %s",
+             f"{summary['n_pairs']:,}", gold, f"{summary['n_images']:,}", len(summary["regions"]), cfg.unit,
              f"{adm:,}", cfg.seed, out)
+    if not args.gold and cfg.gold_n and summary["n_gold"] < cfg.gold_n:
+        log.warning("Only %d of %d OSM-contrast gold pairs found (no graph/pois.parquet, or few views with and "
+                    "without POIs); the qualification test uses what there is. Give --gold FILE for your own.",
+                    summary["n_gold"], cfg.gold_n)
     return 0

@@ -99,7 +99,11 @@ def salience_of_files(paths: list[str]) -> dict[str, float]:
 
 
 def simulate_judgements(tasks: list[dict], panos_dirs: dict[str, Path], cfg: CrowdConfig) -> list[dict]:
-    """Answer every task ``cfg.per_pair`` times; ``panos_dirs`` maps a task's region to its panos folder."""
+    """Answer every task ``cfg.per_pair`` times; ``panos_dirs`` maps a task's region to its panos folder.
+
+    Gold pairs (``gold`` set) are qualification questions, never tasks, so they are skipped.
+    """
+    tasks = [t for t in tasks if not t.get("gold")]
     problems = []
     for k, t in enumerate(tasks):
         miss = [f for f in ("pair_id", "image_a", "image_b", "path_a", "path_b") if f not in t]

@@ -89,6 +89,7 @@ def test_bad_ids(args, message):
 def test_sandbox_only_setting():
     p = get_platform("mturk", {"MTURK_SUBMIT_HOSTS": "https://workersandbox.mturk.com"})
     assert p.frame_ancestors == ("https://workersandbox.mturk.com",)
+    assert p.form_targets == ("https://workersandbox.mturk.com",)
     with pytest.raises(PlatformError):
         p.arrival(_args(turkSubmitTo="https://www.mturk.com"))
     with pytest.raises(PlatformConfigError, match="MTURK_SUBMIT_HOSTS"):
@@ -97,7 +98,7 @@ def test_sandbox_only_setting():
 
 def test_completion_posts_to_external_submit():
     p = get_platform("mturk", {})
-    assert p.frame_ancestors == ("https://www.mturk.com", "https://workersandbox.mturk.com")
+    assert p.frame_ancestors == ("https://www.mturk.com", "https://worker.mturk.com", "https://workersandbox.mturk.com")
     a = p.arrival(_args())
     out = p.completion(a, local_assignment_id="local-9", answer={"description_id": "d1"})
     assert out == {"kind": "post", "url": "https://workersandbox.mturk.com/mturk/externalSubmit",

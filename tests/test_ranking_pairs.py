@@ -107,3 +107,97 @@ def test_cli_writes_tasks_and_bad_input_exits_2(panos, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: No panorama index at") and err.count("\n") == 1
     assert not bad.exists()
+
+
+# -- gold pairs ----------------------------------------------------------------------------
+def _ahead(lat, lon, heading_deg, d_m):
+    h = np.radians(heading_deg)
+    return lat + d_m * np.cos(h) / 111_320.0, lon + d_m * np.sin(h) / (111_320.0 * np.cos(np.radians(lat)))
+
+
+@pytest.fixture(scope="module")
+def panos_with_pois(tmp_path_factory):
+    """Synthetic panos plus a graph/pois.parquet: named shops 10 m ahead of six views, one nameless POI."""
+    import geopandas as gpd
+    from shapely.geometry import Point
+
+    panos = make_synthetic_panos(tmp_path_factory.mktemp("gold") / "gamma" / "panos",
+                                 n_routes=4, nodes_per_route=15, size=32, seed=5)
+    index = pd.read_parquet(panos / "index.parquet")
+    shops = index.iloc[[2, 12, 22, 32, 42, 52]]
+    pts = [Point(*_ahead(r.lat, r.lon, r.heading_deg, 10.0)[::-1]) for r in shops.itertuples()]
+    names = [f"Shop {k}" for k in range(len(pts))]
+    # A nameless POI behind view 7 (outside its front view) must not make it "rich".
+    r7 = index.iloc[7]
+    pts.append(Point(*_ahead(r7.lat, r7.lon, r7.heading_deg + 180.0, 10.0)[::-1]))
+    names.append(None)
+    (panos.parent / "graph").mkdir()
+    gpd.GeoDataFrame({"osm_id": range(len(pts)), "category": "shop", "kind": "bakery", "name": names,
+                      "brand": None}, geometry=pts, crs="EPSG:4326").to_parquet(panos.parent / "graph" / "pois.parquet")
+    return panos, set(shops["pano_id"])
+
+
+def test_osm_gold_pairs_contrast_a_named_shop_with_nothing(panos_with_pois):
+    panos, rich_ids = panos_with_pois
+    recs, summary = sample_pairs([panos], cfg=PairsConfig(n=100, seed=2, gold_n=4))
+    tasks, gold = recs[:100], recs[100:]
+    assert summary["n_pairs"] == 100 and summary["n_gold"] == len(gold) == 4
+    assert all(r["gold"] is None and "gold_source" not in r for r in tasks)
+    import geopandas as gpd
+
+    from pipeline._geo import angle_diff_deg, bearing_deg
+
+    index = pd.read_parquet(panos / "index.parquet").set_index("pano_id")
+    pois = gpd.read_parquet(panos.parent / "graph" / "pois.parquet")
+
+    def in_view(pid, radius_m, named_only):
+        v = index.loc[pid]
+        for p, name in zip(pois.geometry, pois["name"]):
+            if named_only and name is None:
+                continue
+            if (haversine_m(v.lat, v.lon, p.y, p.x) <= radius_m
+                    and abs(angle_diff_deg(bearing_deg(v.lat, v.lon, p.y, p.x), v.heading_deg)) <= 45.0):
+                return True
+        return False
+
+    seen = set()
+    for r in gold:
+        answer, other = (r["image_a"], r["image_b"]) if r["gold"] == "a" else (r["image_b"], r["image_a"])
+        assert r["gold_source"] == "osm"
+        assert in_view(answer, 25.0, True) and not in_view(other, 60.0, False)
+        assert not {answer, other} & seen
+        seen |= {answer, other}
+    assert rich_ids & seen
+    assert {frozenset((r["image_a"], r["image_b"])) for r in gold}.isdisjoint(
+        {frozenset((r["image_a"], r["image_b"])) for r in tasks})
+    # The answer lands on either side.
+    assert {r["gold"] for r in sample_pairs([panos], cfg=PairsConfig(n=100, seed=3, gold_n=6))[0][100:]} == {"a", "b"}
+
+
+def test_requester_gold_file_replaces_osm_gold_and_is_checked(panos_with_pois, tmp_path):
+    from pipeline._errors import InputFileError
+
+    panos, _ = panos_with_pois
+    ids = pd.read_parquet(panos / "index.parquet")["pano_id"].tolist()
+    good = tmp_path / "gold.jsonl"
+    good.write_text(json.dumps({"image_a": ids[0], "image_b": ids[30], "gold": "b"}) + "\n")
+    recs, summary = sample_pairs([panos], cfg=PairsConfig(n=10), gold_file=good)
+    assert summary["n_gold"] == 1
+    assert {k: recs[-1][k] for k in ("image_a", "image_b", "gold", "gold_source")} == {
+        "image_a": ids[0], "image_b": ids[30], "gold": "b", "gold_source": "requester"}
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(json.dumps({"image_a": ids[0], "image_b": "nope", "gold": "c"}) + "\n")
+    with pytest.raises(InputFileError) as e:
+        sample_pairs([panos], cfg=PairsConfig(n=10), gold_file=bad)
+    assert str(e.value) == (f"Gold file {str(bad)!r}: line 1: gold must be 'a', 'b' or 'tie', got 'c'; "
+                            "line 1: 'nope' is not a pano_id of the panos index; fix it or leave out --gold.")
+
+
+def test_simulated_crowd_never_answers_gold_pairs(panos_with_pois):
+    from ranking.simulate import CrowdConfig, simulate_judgements
+
+    panos, _ = panos_with_pois
+    recs, _ = sample_pairs([panos], cfg=PairsConfig(n=20, gold_n=3))
+    judged = simulate_judgements(recs, {"gamma": panos}, CrowdConfig(per_pair=1))
+    gold_ids = {r["pair_id"] for r in recs if r["gold"]}
+    assert gold_ids and not gold_ids & {j["pair_id"] for j in judged} and len(judged) == 20

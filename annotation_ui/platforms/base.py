@@ -40,7 +40,10 @@ class CrowdPlatform(ABC):
     """One crowd platform: checks arrivals and builds the completion hand-off."""
 
     name: str
-    frame_ancestors: tuple[str, ...]  # for the Content-Security-Policy header
+    #: Origins allowed to frame our pages (CSP ``frame-ancestors``).
+    frame_ancestors: tuple[str, ...]
+    #: Origins the completion hand-off posts or redirects to (CSP ``form-action``).
+    form_targets: tuple[str, ...] = ()
 
     @abstractmethod
     def arrival(self, args: Mapping[str, str]) -> Arrival:

@@ -31,6 +31,9 @@ PREVIEW_ASSIGNMENT_ID = "ASSIGNMENT_ID_NOT_AVAILABLE"
 PRODUCTION_WORKER_HOST = "https://www.mturk.com"
 SANDBOX_WORKER_HOST = "https://workersandbox.mturk.com"
 SUBMIT_HOSTS = (PRODUCTION_WORKER_HOST, SANDBOX_WORKER_HOST)
+# The production worker site that frames an ExternalQuestion moved to worker.mturk.com;
+# the legacy www.mturk.com pages still frame it, and the sandbox frames from its own host.
+PRODUCTION_FRAME_HOSTS = (PRODUCTION_WORKER_HOST, "https://worker.mturk.com")
 SUBMIT_PATH = "/mturk/externalSubmit"
 SANDBOX_ENDPOINT = "https://mturk-requester-sandbox.us-east-1.amazonaws.com"
 PRODUCTION_ENDPOINT = "https://mturk-requester.us-east-1.amazonaws.com"
@@ -58,7 +61,8 @@ class MTurkPlatform(CrowdPlatform):
     """Workers who arrive in an MTurk ExternalQuestion frame."""
 
     name = "mturk"
-    frame_ancestors = SUBMIT_HOSTS
+    frame_ancestors = PRODUCTION_FRAME_HOSTS + (SANDBOX_WORKER_HOST,)
+    form_targets = SUBMIT_HOSTS
 
     def __init__(self, *, submit_hosts: tuple[str, ...] = SUBMIT_HOSTS):
         for h in submit_hosts:
@@ -66,7 +70,9 @@ class MTurkPlatform(CrowdPlatform):
                 msg = f"MTURK_SUBMIT_HOSTS may only hold {', '.join(SUBMIT_HOSTS)}; got {h!r}."
                 raise PlatformConfigError(msg)
         self.submit_hosts = tuple(submit_hosts)
-        self.frame_ancestors = tuple(submit_hosts)
+        self.form_targets = self.submit_hosts
+        frames = PRODUCTION_FRAME_HOSTS if PRODUCTION_WORKER_HOST in submit_hosts else ()
+        self.frame_ancestors = frames + ((SANDBOX_WORKER_HOST,) if SANDBOX_WORKER_HOST in submit_hosts else ())
 
     @classmethod
     def from_settings(cls, settings: Mapping) -> "MTurkPlatform":

@@ -36,7 +36,8 @@ from .base import Arrival, CrowdPlatform, PlatformConfigError, PlatformError, ch
 log = logging.getLogger(__name__)
 
 API_BASE = "https://api.prolific.com/api/v1/"
-COMPLETE_URL = "https://app.prolific.com/submissions/complete"
+PROLIFIC_ORIGIN = "https://app.prolific.com"
+COMPLETE_URL = PROLIFIC_ORIGIN + "/submissions/complete"
 PROLIFIC_ID_RE = re.compile(r"[0-9a-f]{24}")
 COMPLETION_CODE_RE = re.compile(r"[A-Za-z0-9]{4,32}")
 PLACEHOLDERS = {"PROLIFIC_PID": "{{%PROLIFIC_PID%}}", "STUDY_ID": "{{%STUDY_ID%}}", "SESSION_ID": "{{%SESSION_ID%}}"}
@@ -53,6 +54,8 @@ class ProlificPlatform(CrowdPlatform):
     name = "prolific"
     # Prolific sends participants to the study URL in their own tab; nothing frames us.
     frame_ancestors = ("'self'",)
+    # The completion redirect follows a form post, and form-action governs it.
+    form_targets = (PROLIFIC_ORIGIN,)
 
     def __init__(self, completion_code: str, *, study_ids: tuple[str, ...] = ()):
         if not isinstance(completion_code, str) or not COMPLETION_CODE_RE.fullmatch(completion_code):
