@@ -90,9 +90,12 @@ $(D)/landmarks.jsonl: $(D)/graph/stats.json $(D)/routes.jsonl $(D)/panos/summary
 	$(STAGE) landmarks --region $(REGION) --graph $(D)/graph --routes $(D)/routes.jsonl --panos $(D)/panos --out $@
 
 descriptions: $(D)/crowd/descriptions.jsonl ## route descriptions (simulated describer, or the app's export with CROWD=app)
+follows: $(D)/crowd/follows.jsonl ## walks following the descriptions + the Human row, follows_summary.json (simulated followers, or CROWD=app)
 # The simulated crowd pass runs through the real app (in-process, on a local
-# port): it imports the tasks, qualifies, steps every route, submits, and exports.
-$(D)/crowd/descriptions.jsonl: $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/pairs/tasks.jsonl annotation_ui/simulate.py | $(VENV)/.installed
+# port): it imports the tasks, qualifies, steps every route, submits; then
+# simulated followers walk the stored descriptions through the follow task
+# (never a route they described); then it exports. One recipe, both files.
+$(D)/crowd/descriptions.jsonl $(D)/crowd/follows.jsonl &: $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/pairs/tasks.jsonl annotation_ui/simulate.py annotation_ui/follow.py annotation_ui/navigation.py | $(VENV)/.installed
 ifeq ($(CROWD),simulated)
 	$(PY) -m annotation_ui.simulate --region $(REGION) --through-app --out $(D)/crowd/
 else
@@ -110,12 +113,21 @@ export: $(D)/release/$(VERSION)/checksums.sha256 ## write the versioned release 
 $(D)/release/$(VERSION)/checksums.sha256: $(D)/curated/descriptions.jsonl $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/panos/summary.json $(D)/graph/stats.json $(CFG) pipeline/export.py pipeline/splits.py pipeline/memory.py pipeline/env.py pipeline/_stats.py pipeline/_release_schema.py | $(VENV)/.installed
 	$(STAGE) export --region $(REGION) --version $(VERSION) $(if $(ALLOW_UNREVIEWED),--allow-unreviewed)
 
+# The random walk (20 walks per episode, every split: a walk learns nothing, so
+# all 12 demo routes count) and the shortest-path oracle, beside the paper's
+# Random row; oracle.json is written first, so random.json marks completion.
+evaluate: $(D)/eval/random.json ## score the random-walk and oracle baselines on the release (+ random.png, oracle.json)
+$(D)/eval/random.json: $(D)/release/$(VERSION)/checksums.sha256 pipeline/evaluate.py pipeline/env.py pipeline/_navkernels.py | $(VENV)/.installed
+	$(STAGE) evaluate --release $(D)/release/$(VERSION) --split all --baseline oracle --out $(D)/eval/oracle.json
+	$(STAGE) evaluate --release $(D)/release/$(VERSION) --split all --baseline random --repeats 20 --out $@
+
 # --------------------------------------------------------------------- verbs
 
 demo: $(VENV)/.installed ## set everything up and run every stage on the bundled region
 	@$(MAKE) --no-print-directory graph routes panos pairs judgements ranker landmarks descriptions curate REGION=$(REGION)
 	@$(MAKE) --no-print-directory export REGION=$(REGION) ALLOW_UNREVIEWED=1
-	@echo "demo finished: see $(D)/ (graph/map.png, routes.png, panos/, ranker/curve.png, landmark_plots/)"
+	@$(MAKE) --no-print-directory evaluate REGION=$(REGION)
+	@echo "demo finished: see $(D)/ (graph/map.png, routes.png, panos/, ranker/curve.png, landmark_plots/, eval/random.png, crowd/follows_summary.json)"
 
 test: $(VENV)/.installed-dev system-deps ## set up and run the whole test suite
 	$(PY) -m pytest -q
@@ -131,6 +143,7 @@ bench: $(VENV)/.installed-dev ## run the benchmarks (figures in bench/RESULTS.md
 	$(PY) bench/landmarks.py
 	$(PY) bench/memory.py
 	$(PY) bench/export.py
+	$(PY) bench/evaluate.py
 
 clean-region: ## delete the generated data of REGION (keeps its config)
 	rm -rf $(D)

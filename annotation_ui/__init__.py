@@ -3,13 +3,16 @@
 ``create_app`` is the application factory (flaskr pattern). Areas are blueprints:
 
 - ``worker``: arrival from a crowd platform, qualification, ranking and route tasks;
+- ``follow``: the follow-the-directions task (the paper's Human row), stepped on the server;
 - ``admin``: publish batches, progress, review, workers, payments (password login);
 - ``media``: panorama and view images from ``data/<region>/panos``;
 - ``api``: JSON (health, lease heartbeat, admin progress and submissions).
 
 ``db`` owns the engine and sessions; ``importer`` turns pipeline artifacts into
 items and assignments; ``allocation`` leases them; ``quality`` checks text;
-``export`` writes ``judgements.jsonl`` and ``descriptions.jsonl``; ``security``
+``navigation`` walks the street graph and scores walks; ``imagery`` finds (or
+renders) what a follower sees; ``export`` writes ``judgements.jsonl``,
+``descriptions.jsonl`` and ``follows.jsonl``; ``security``
 holds tickets, CSRF, admin sign-in and the headers; ``settings`` every default.
 ``platforms`` (self-hosted, Prolific, MTurk) and ``simulate`` (the labelled
 simulated crowd) are the crowd side.
@@ -73,9 +76,10 @@ def create_app(test_config: dict | None = None) -> Flask:
     if app.config["AUTO_MIGRATE"]:
         db.upgrade(app.extensions["t2n_db"]["engine"])
 
-    from . import admin, api, media, security, worker, cli
+    from . import admin, api, follow, media, security, worker, cli
 
     app.register_blueprint(worker.bp)
+    app.register_blueprint(follow.bp)
     app.register_blueprint(admin.bp)
     app.register_blueprint(media.bp)
     app.register_blueprint(api.bp)

@@ -81,9 +81,11 @@ def dashboard():
                         "qualification checks the short route only.")
     if not items.get("qual_route") and items:
         warnings.append("No qualification route was imported (landmarks.jsonl is missing).")
+    from .follow import dashboard_follow
+
     return render_template("admin/dashboard.html", items=items, pool=allocation.pool_counts(s), reviews=reviews,
                            flagged=flagged, workers=workers, quals=quals, batches=batches, to_review=to_review,
-                           warnings=warnings)
+                           warnings=warnings, **dashboard_follow(s))
 
 
 @bp.route("/publish", methods=["GET", "POST"])
@@ -95,7 +97,7 @@ def publish():
     if request.method == "POST":
         try:
             workers = int(request.form.get("workers_per_item") or cfg["WORKERS_PER_ITEM"])
-            kinds = [k for k in ("rank", "describe") if request.form.get(f"kind_{k}")]
+            kinds = [k for k in ("rank", "describe", "follow") if request.form.get(f"kind_{k}")]
             if not kinds:
                 raise ValueError("Please choose at least one kind of task to publish.")
             result = run_import_publish(db.begin_write(db.session()), region=region, kinds=kinds, workers_per_item=workers)
@@ -117,10 +119,13 @@ def run_import_publish(s, *, region: str, kinds: list[str], workers_per_item: in
     cfg = current_app.config
     rep = importer.import_region(s, cfg["DATA_DIR"], region, qual_subroutes=int(cfg["QUAL_ROUTE_SUBROUTES"]))
     out = {"import": rep.summary(), "problems": rep.problems, "published": []}
+    from .cli import make_follow_items, reward_for
+
     for kind in kinds:
-        reward = int(cfg["REWARD_RANK_CENTS"] if kind == "rank" else cfg["REWARD_DESCRIBE_CENTS"])
+        if kind == "follow":  # from the stored descriptions (FOLLOW_FROM_REVIEW); authors kept off their own
+            out["problems"].append(make_follow_items(s, region))
         batch, n = importer.publish(s, region=region, kind=kind, workers_per_item=workers_per_item,
-                                    reward_cents=reward)
+                                    reward_cents=reward_for(kind))
         out["published"].append(f"{kind}: {n:,} new assignments in batch {batch.id}")
     s.commit()
     current_app.extensions.pop("t2n_street_patterns", None)
@@ -137,10 +142,18 @@ def _others_text(s, sub: Submission) -> list[tuple[int, str, dict]]:
 
 def _view(s, sub: Submission) -> dict:
     sig = dict(sub.signals or {})
+    out = {"sub": sub, "signals": sig}
     if sub.kind == "describe":
         sig["near_duplicates"] = quality.near_duplicates(sub.answer, _others_text(s, sub),
                                                          threshold=float(current_app.config["NEAR_DUPLICATE_JACCARD"]))
-    return {"sub": sub, "signals": sig}
+        from .follow import followers_of
+
+        out["followers"] = followers_of(s, sub)
+    elif sub.kind == "follow":
+        from .follow import walk_figure
+
+        out["figure"] = walk_figure(s, sub)
+    return out
 
 
 @bp.get("/review")
@@ -148,17 +161,22 @@ def _view(s, sub: Submission) -> dict:
 def review():
     s = db.session()
     wid = request.args.get("worker")
+    flag = request.args.get("flag") if request.args.get("flag") == "followers" else None
     q = sa.select(Submission).where(Submission.review == "pending", Submission.sampled.is_(True))
+    if flag:  # descriptions whose followers mostly failed, whatever their review state
+        q = sa.select(Submission).where(Submission.kind == "describe")
     if wid:
         q = q.where(Submission.worker_id == wid)
-    subs = list(s.scalars(q.order_by(Submission.worker_id, Submission.id).limit(200)))
+    subs = list(s.scalars(q.order_by(Submission.worker_id, Submission.id).limit(5000 if flag else 200)))
+    if flag:
+        subs = [x for x in subs if (x.signals or {}).get("followers_failed")][:200]
     groups: dict[str, list] = {}
     for sub in subs:
         groups.setdefault(sub.worker_id, []).append(_view(s, sub))
     pending_rest = dict(s.execute(sa.select(Submission.worker_id, sa.func.count())
                                   .where(Submission.review == "pending", Submission.sampled.is_(False))
                                   .group_by(Submission.worker_id)).all())
-    return render_template("admin/review.html", groups=groups, pending_rest=pending_rest, worker=wid)
+    return render_template("admin/review.html", groups=groups, pending_rest=pending_rest, worker=wid, flag=flag)
 
 
 @bp.get("/submission/<int:sid>")
@@ -170,9 +188,9 @@ def submission(sid: int):
 
 
 def _reward(s, sub: Submission) -> int:
-    if sub.kind == "rank":
-        return int(current_app.config["REWARD_RANK_CENTS"])
-    return int(current_app.config["REWARD_DESCRIBE_CENTS"])
+    from .cli import reward_for
+
+    return reward_for(sub.kind)
 
 
 def approve_submission(s, sub: Submission) -> bool:
@@ -218,6 +236,10 @@ def reject(sid: int):
         a = s.get(Assignment, sub.assignment_id)
         importer.add_slot(s, sub.item, a.batch_id if a else None)
     s.commit()
+    if res.rowcount == 1 and sub.kind == "follow":  # a rejected walk no longer counts for its description
+        from .follow import update_followers
+
+        update_followers(s, sub.item_id)
     return redirect(request.form.get("back") if _local(request.form.get("back")) else url_for("admin.review"), 303)
 
 
@@ -376,7 +398,8 @@ def export():
     out = Path(current_app.config["DATA_DIR"]) / current_app.config["REGION"] / "crowd"
     counts = export_mod.export(db.session(), out)
     return render_template("worker/message.html", title="Exported",
-                           message=f"Wrote {counts['judgements']:,} judgements and {counts['descriptions']:,} "
-                                   f"descriptions to {out}.", admin=True)
+                           message=f"Wrote {counts['judgements']:,} judgements, {counts['descriptions']:,} "
+                                   f"descriptions and {counts['follows']:,} follows (with the Human row) to {out}.",
+                           admin=True)
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import datetime as dt
 import functools
+import time
+import weakref
 from dataclasses import dataclass
 
 import sqlalchemy as sa
@@ -190,6 +192,82 @@ def submit(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, 
         return _after_miss(s, assignment.id, worker.id)
 
 
+def _dt_param(name: str):
+    return sa.bindparam(name, type_=Assignment.__table__.c.leased_at.type)
+
+
+# The ranking loop's statements, built once (Core, on the table: no ORM work per row).
+_A, _S, _W = Assignment.__table__, Submission.__table__, Worker.__table__
+_SUBMIT_UPDATE = (sa.update(_A).where(_A.c.id == sa.bindparam("p_aid"), _A.c.worker_id == sa.bindparam("p_worker"),
+                                      _A.c.status == "leased")
+                  .values(status="submitted", submitted_at=_dt_param("p_now")))
+_SUBMIT_INSERT = sa.insert(_S).values(
+    assignment_id=sa.bindparam("p_aid"), item_id=sa.bindparam("p_item"), worker_id=sa.bindparam("p_worker"),
+    kind=sa.bindparam("p_kind"), platform=sa.bindparam("p_platform"), source=sa.bindparam("p_source"),
+    answer=sa.bindparam("p_answer", type_=_S.c.answer.type), started_at=_dt_param("p_started"),
+    submitted_at=_dt_param("p_now"), time_s=sa.bindparam("p_time_s"), keystrokes=sa.bindparam("p_keystrokes"),
+    paste_events=sa.bindparam("p_paste_events"), signals=sa.bindparam("p_signals", type_=_S.c.signals.type),
+    sampled=sa.bindparam("p_sampled"), review="pending").returning(_S.c.id)
+_COUNT_SUBMISSION = (sa.update(_W).where(_W.c.id == sa.bindparam("p_worker"))
+                     .values(n_submissions=_W.c.n_submissions + 1))
+_HELD = (sa.select(_A.c.id).where(_A.c.worker_id == sa.bindparam("p_worker"), _A.c.kind == sa.bindparam("p_kind"),
+                                  _A.c.status == "leased").order_by(_A.c.leased_at).limit(1))
+_EXTEND_HELD = (sa.update(_A).where(_A.c.id == sa.bindparam("p_held"), _A.c.worker_id == sa.bindparam("p_worker"),
+                                    _A.c.status == "leased")
+                .values(lease_expires_at=_dt_param("p_expires")))
+
+
+def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, time_s: float,
+                     keystrokes: int | None, paste_events: int | None, signals: dict, sampled: bool, lease_s: int,
+                     external_assignment_id: str | None = None, external_task_id: str | None = None,
+                     now: dt.datetime | None = None) -> tuple[SubmitResult, str | None]:
+    """Store the answer and lease the worker's next assignment of the same kind, in one write transaction.
+
+    This is ``submit`` followed by ``claim`` (same rules: a lease the worker still
+    holds comes back first, then open slots, then lapsed leases), committed once,
+    so the ranking loop costs one write per answer. Returns the submit's result and
+    the next assignment's id (None when the answer was not stored or nothing is left).
+    """
+    now = now or utcnow()
+    p = {"p_aid": assignment.id, "p_item": assignment.item_id, "p_worker": worker.id, "p_kind": assignment.kind,
+         "p_platform": worker.platform, "p_source": worker.source, "p_answer": answer,
+         "p_started": assignment.served_at or assignment.leased_at, "p_now": now, "p_time_s": float(time_s),
+         "p_keystrokes": keystrokes, "p_paste_events": paste_events, "p_signals": signals, "p_sampled": sampled,
+         "p_batch": None, "p_expires": now + dt.timedelta(seconds=lease_s), "p_ext_a": external_assignment_id,
+         "p_ext_t": external_task_id}
+    begin_write(s)
+    conn = s.connection()
+    try:
+        if conn.execute(_SUBMIT_UPDATE, p).rowcount != 1:
+            s.rollback()
+            return _after_miss(s, assignment.id, worker.id), None
+        stored = SubmitResult("stored", conn.execute(_SUBMIT_INSERT, p).scalar_one())
+        conn.execute(_COUNT_SUBMISSION, p)
+        nxt = conn.execute(_HELD, p).scalar()
+        if nxt is not None:
+            conn.execute(_EXTEND_HELD, {**p, "p_held": nxt})
+        else:
+            nxt = (conn.execute(_claim_statement(True, False), p).scalar()
+                   or conn.execute(_claim_statement(False, False), p).scalar())
+        s.commit()
+    except IntegrityError:
+        # A parallel request of this worker won a slot of the same item (or stored this
+        # answer): nothing was written. Take the two steps apart; each resolves its race.
+        s.rollback()
+        stored = submit(s, assignment, worker, answer=answer, time_s=time_s, keystrokes=keystrokes,
+                        paste_events=paste_events, signals=signals, sampled=sampled, now=now)
+        if stored.status != "stored":
+            return stored, None
+        nxt = None
+    if nxt is None:
+        # Nothing matched here; ``claim`` re-checks (on PostgreSQL, SKIP LOCKED may have
+        # passed the last rows while a parallel claim held them).
+        a = claim(s, worker.id, assignment.kind, lease_s=lease_s, external_assignment_id=external_assignment_id,
+                  external_task_id=external_task_id, now=now)
+        nxt = a.id if a is not None else None
+    return stored, nxt
+
+
 def _after_miss(s: Session, assignment_id: str, worker_id: str) -> SubmitResult:
     sub = s.scalar(sa.select(Submission).where(Submission.assignment_id == assignment_id))
     if sub is not None and sub.worker_id == worker_id:
@@ -208,10 +286,41 @@ def pool_counts(s: Session, now: dt.datetime | None = None) -> dict[str, dict[st
     return out
 
 
-def items_remaining(s: Session, worker_id: str, kind: str, now: dt.datetime | None = None) -> int:
-    """Return how many items of ``kind`` the worker could still be given."""
+def items_remaining(s: Session, worker_id: str, kind: str, now: dt.datetime | None = None, *,
+                    max_age_s: float = 0.0) -> int:
+    """Return how many items of ``kind`` the worker could still be given.
+
+    That is the items with an available slot, less those the worker already holds
+    or did. The first count reads every open slot of the kind (tens of milliseconds
+    for a large pool), so with ``max_age_s`` it may be reused for that long within
+    this process, unless a batch was published or switched on or off meanwhile. The
+    worker's own part is always counted afresh, so their own answers show at once.
+    """
     now = now or utcnow()
     mine = sa.select(Assignment.item_id).where(Assignment.worker_id == worker_id).scalar_subquery()
-    return s.scalar(sa.select(sa.func.count(sa.distinct(Assignment.item_id))).join(Batch, Batch.id == Assignment.batch_id)
-                    .where(Assignment.kind == kind, _available(now), Batch.active.is_(True),
-                           Assignment.item_id.not_in(mine))) or 0
+    available = (sa.select(sa.func.count(sa.distinct(Assignment.item_id))).join(Batch, Batch.id == Assignment.batch_id)
+                 .where(Assignment.kind == kind, _available(now), Batch.active.is_(True)))
+    if max_age_s <= 0:
+        return s.scalar(available.where(Assignment.item_id.not_in(mine))) or 0
+    version = tuple(s.execute(sa.select(sa.func.count(), sa.func.max(Batch.id),
+                                        sa.func.count(sa.case((Batch.active.is_(True), 1))))).one())
+    cache = _available_counts.setdefault(s.get_bind(), {})
+    hit = cache.get(kind)
+    t = time.monotonic()
+    if hit is not None and hit[0] == version and t - hit[1] <= max_age_s:
+        total = hit[2]
+    else:
+        total = s.scalar(available) or 0
+        cache[kind] = (version, t, total)
+    # Walk from the worker's own rows (an index on worker_id), not from the pool.
+    own = sa.select(Assignment.item_id).where(Assignment.worker_id == worker_id).distinct().subquery()
+    slot = sa.orm.aliased(Assignment)
+    open_slot = (sa.select(slot.id).join(Batch, Batch.id == slot.batch_id)
+                 .where(slot.item_id == own.c.item_id, slot.kind == kind, Batch.active.is_(True),
+                        sa.or_(slot.status == "open", sa.and_(slot.status == "leased", slot.lease_expires_at < now))))
+    done = s.scalar(sa.select(sa.func.count()).select_from(own).where(open_slot.exists())) or 0
+    return max(0, total - done)
+
+
+# Engine -> {kind: (batches version, monotonic time, items with an available slot)}.
+_available_counts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -4,7 +4,9 @@
   imports and publishes the region first when the database has no tasks yet.
 - ``db upgrade`` / ``db current``: Alembic migrations.
 - ``import --region NAME [--publish] [--workers N]``: load the region's tasks.
-- ``publish --kind rank|describe [--workers N]``.
+- ``publish --kind rank|describe|follow [--workers N]``; for ``follow``, the follow items are
+  made first from the stored descriptions (``FOLLOW_FROM_REVIEW``) or, with ``--release DIR``,
+  from a release's instructions (``--split``, ``--level``).
 - ``export --out DIR [--region NAME]``.
 - ``invite WORKER_ID...``: print self-hosted invite links.
 - ``reconcile --platform prolific|mturk [--task ID...]``: check stored answers against the
@@ -46,6 +48,24 @@ def import_and_publish(region: str, *, publish: bool, workers: int | None) -> di
         s.close()
 
 
+def reward_for(kind: str) -> int:
+    cfg = current_app.config
+    return int({"rank": cfg["REWARD_RANK_CENTS"], "follow": cfg["REWARD_FOLLOW_CENTS"]}.get(kind, cfg["REWARD_DESCRIBE_CENTS"]))
+
+
+def make_follow_items(s, region: str, *, release_dir=None, split: str = "test", levels: tuple[int, ...] = (4,),
+                      per_route: int | None = None) -> str:
+    """Make (or refresh) the region's follow items; return the summary line. The caller commits."""
+    cfg = current_app.config
+    if release_dir:
+        rep = importer.follow_items_from_release(s, release_dir, region=region, data_dir=cfg["DATA_DIR"], split=split,
+                                                 levels=levels)
+    else:
+        rep = importer.follow_items_from_descriptions(s, region=region, data_dir=cfg["DATA_DIR"],
+                                                      reviews=tuple(cfg["FOLLOW_FROM_REVIEW"]), per_route=per_route)
+    return rep.summary()
+
+
 def register(app) -> None:
     dbg = AppGroup("db", help="Database migrations.")
 
@@ -79,18 +99,34 @@ def register(app) -> None:
             click.echo(line)
 
     @app.cli.command("publish")
-    @click.option("--kind", type=click.Choice(["rank", "describe"]), required=True)
+    @click.option("--kind", type=click.Choice(["rank", "describe", "follow"]), required=True)
     @click.option("--region", default=None)
-    @click.option("--workers", type=int, default=None)
-    def publish_cmd(kind, region, workers):
+    @click.option("--workers", type=int, default=None,
+                  help="workers per item (default WORKERS_PER_ITEM; FOLLOWERS_PER_ITEM for follow)")
+    @click.option("--release", "release_dir", default=None, type=click.Path(file_okay=False, exists=True),
+                  help="follow: make the items from this release's instructions instead of the stored descriptions")
+    @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test"]),
+                  help="follow --release: the split (the paper's Human row is on test)")
+    @click.option("--level", "levels", multiple=True, type=click.Choice(["1", "2", "3", "4"]),
+                  help="follow --release: difficulty levels (repeat; default 4, the full routes)")
+    def publish_cmd(kind, region, workers, release_dir, split, levels):
         """Give every item of KIND at least N worker slots."""
         cfg = current_app.config
+        region = region or cfg["REGION"]
         s = _session()
-        n = int(workers or cfg["WORKERS_PER_ITEM"])
-        reward = int(cfg["REWARD_RANK_CENTS"] if kind == "rank" else cfg["REWARD_DESCRIBE_CENTS"])
-        batch, k = importer.publish(s, region=region or cfg["REGION"], kind=kind, workers_per_item=n, reward_cents=reward)
-        s.commit()
-        s.close()
+        try:
+            if kind == "follow":
+                click.echo(make_follow_items(s, region, release_dir=release_dir, split=split,
+                                             levels=tuple(int(x) for x in levels) or (4,)))
+            n = int(workers or (cfg["FOLLOWERS_PER_ITEM"] if kind == "follow" else cfg["WORKERS_PER_ITEM"]))
+            batch, k = importer.publish(s, region=region, kind=kind, workers_per_item=n, reward_cents=reward_for(kind))
+            s.commit()
+        except (importer.ImportFilesError, ValueError, FileNotFoundError) as e:
+            s.rollback()
+            click.echo(f"error: {e}", err=True)
+            sys.exit(2)
+        finally:
+            s.close()
         click.echo(f"Published {k:,} new {kind} assignments (batch {batch.id}).")
 
     @app.cli.command("gold-from-consensus")
@@ -116,7 +152,8 @@ def register(app) -> None:
             counts = export_mod.export(s, out_dir, region=region)
         finally:
             s.close()
-        click.echo(f"Wrote {counts['judgements']:,} judgements and {counts['descriptions']:,} descriptions to {out_dir}.")
+        click.echo(f"Wrote {counts['judgements']:,} judgements, {counts['descriptions']:,} descriptions and "
+                   f"{counts['follows']:,} follows (and the Human row, follows_summary.json) to {out_dir}.")
 
     @app.cli.command("reconcile")
     @click.option("--platform", type=click.Choice(["prolific", "mturk"]), required=True)

@@ -72,7 +72,9 @@ def make_engine(url: str, *, busy_timeout_ms: int = 10_000) -> Engine:
                 conn.exec_driver_sql("BEGIN")
 
         return engine
-    return sa.create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10)
+    # READ COMMITTED (PostgreSQL's own default, pinned here): every statement reads
+    # afresh, which the conditional UPDATEs in allocation.py and begin_write rely on.
+    return sa.create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10, isolation_level="READ COMMITTED")
 
 
 class _WriteGate:
@@ -116,6 +118,7 @@ class _WriteGate:
 def _release_gate(session, transaction) -> None:
     # The root transaction ended (after the real COMMIT or ROLLBACK, or on close).
     if transaction.parent is None:
+        session.info.pop("t2n_writing", None)
         gate = session.info.pop("t2n_gate", None)
         if gate is not None:
             gate.release()
@@ -144,20 +147,36 @@ def session() -> Session:
 def begin_write(s: Session) -> Session:
     """End the session's current transaction and open one meant for writing.
 
-    On SQLite this is ``BEGIN IMMEDIATE``; on PostgreSQL a plain transaction.
+    On SQLite this is ``BEGIN IMMEDIATE``. On PostgreSQL (READ COMMITTED: each
+    statement reads afresh) a transaction that has only read goes on and writes;
+    ending it would cost a COMMIT, a new pool checkout and its ping for nothing.
     Objects already loaded stay usable (``expire_on_commit=False``).
     """
+    if s.in_transaction() and s.get_bind().dialect.name != "sqlite" and not (s.new or s.dirty or s.deleted):
+        s.info["t2n_writing"] = True
+        return s
     s.commit()
     conn = s.connection(execution_options={"t2n_write": True})
+    s.info["t2n_writing"] = True
     gate = conn.info.pop("t2n_gate", None)
     if gate is not None:
         s.info["t2n_gate"] = gate  # released by _release_gate when this transaction ends
     return s
 
 
-def close_session(_exc=None) -> None:
+def close_session(exc=None) -> None:
     s = g.pop("db_session", None)
-    if s is not None:
+    if s is None:
+        return
+    try:
+        if (exc is None and s.in_transaction() and not s.info.get("t2n_writing") and not (s.new or s.dirty or s.deleted)
+                and s.get_bind().dialect.name == "postgresql"):
+            # A transaction that only read: COMMIT ends it as ROLLBACK would, but psycopg
+            # forgets its prepared statements on every ROLLBACK (and says DEALLOCATE ALL).
+            s.commit()
+    except sa.exc.SQLAlchemyError:
+        log.warning("Ending a read-only transaction failed; rolling it back.", exc_info=True)
+    finally:
         s.close()
 
 

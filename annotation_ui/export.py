@@ -1,9 +1,10 @@
-"""Export judgements and descriptions as JSON lines for the later pipeline stages.
+"""Export judgements, descriptions and follows as JSON lines for the later pipeline stages.
 
-Formats: docs/ARTIFACTS.md (``crowd/judgements.jsonl``, ``crowd/descriptions.jsonl``).
-Both files are written atomically (temporary name, then rename). Qualification
+Formats: docs/ARTIFACTS.md (``crowd/judgements.jsonl``, ``crowd/descriptions.jsonl``,
+``crowd/follows.jsonl`` and the Human row, ``crowd/follows_summary.json``).
+Every file is written atomically (temporary name, then rename). Qualification
 answers are not exported; rejected work is, with its review state, so the
-curation stage can decide.
+curation stage can decide (the Human row leaves rejected walks out).
 """
 
 from __future__ import annotations
@@ -57,12 +58,55 @@ def description_records(s: Session, region: str | None = None):
                "external_assignment_id": a.external_assignment_id}
 
 
+def follow_records(s: Session, region: str | None = None):
+    """One record per stored walk: who, which instruction, every step with its timings, the metrics."""
+    q = (sa.select(Submission, Item, Worker, Assignment).join(Item, Item.id == Submission.item_id)
+         .join(Worker, Worker.id == Submission.worker_id).join(Assignment, Assignment.id == Submission.assignment_id)
+         .where(Submission.kind == "follow").order_by(Submission.id))
+    if region:
+        q = q.where(Item.region == region)
+    for sub, item, w, a in s.execute(q):
+        p, ans = item.payload, sub.answer or {}
+        yield {"follow_id": f"follow-{sub.assignment_id}", "assignment_id": sub.assignment_id,
+               "worker_id": w.external_id, "platform": "simulated" if sub.source == "simulated" else w.platform,
+               "source": sub.source, "instruction_origin": p.get("origin"), "description_id": p.get("description_id"),
+               "release_id": p.get("release_id"), "route_id": p.get("route_id"), "level": p.get("level"),
+               "instruction": p.get("instruction"), "start_node": p.get("start_node"),
+               "start_heading": p.get("start_heading"), "goal_node": (p.get("gold") or [None])[-1],
+               "gold": list(p.get("gold") or []), "gold_length_m": p.get("gold_length_m"),
+               "budget_m": ans.get("budget_m"), "trajectory": list(ans.get("trajectory") or []),
+               "actions": list(ans.get("actions") or []), "steps": list(ans.get("steps") or []),
+               "stopped_by": ans.get("stopped_by"), "path_length_m": ans.get("path_length_m"),
+               "metrics": dict(ans.get("metrics") or {}), "started_at": _iso(sub.started_at),
+               "submitted_at": _iso(sub.submitted_at), "time_s": round(float(sub.time_s), 3),
+               "signals": {k: v for k, v in (sub.signals or {}).items() if k != "platform"},
+               "review": sub.review, "feedback": sub.feedback, "region": item.region,
+               "external_assignment_id": a.external_assignment_id}
+
+
+def follows_summary(records: list[dict]) -> dict:
+    """The Human row (paper Table 3) of exported walks: per source and level, rejected walks left out."""
+    from .navigation import human_row
+
+    kept = [r for r in records if r["review"] != "rejected"]
+    return {"rows": human_row(kept), "walks": len(records), "rejected_left_out": len(records) - len(kept),
+            "paper_human_row": {"spl": 0.611, "ne_m": 124.5, "steps": 35.5},
+            "note": "SPL, success (SR), TC, nDTW, SDTW and SED are fractions; ne_m and spd_m metres (straight-line "
+                    "and along the graph). Rows with source 'simulated' come from the labelled stand-in follower, "
+                    "never from people."}
+
+
 def export(s: Session, out_dir: str | Path, *, region: str | None = None) -> dict[str, int]:
-    """Write ``judgements.jsonl`` and ``descriptions.jsonl`` into ``out_dir``; return the counts."""
+    """Write ``judgements.jsonl``, ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json``; return the counts."""
+    from pipeline._io import write_json
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     nj = write_jsonl(out / "judgements.jsonl", judgement_records(s, region))
     nd = write_jsonl(out / "descriptions.jsonl", description_records(s, region))
+    follows = list(follow_records(s, region))
+    nf = write_jsonl(out / "follows.jsonl", follows)
+    write_json(out / "follows_summary.json", follows_summary(follows))
     s.rollback()
-    log.info("Exported %s judgements and %s descriptions to %s", f"{nj:,}", f"{nd:,}", out)
-    return {"judgements": nj, "descriptions": nd}
+    log.info("Exported %s judgements, %s descriptions and %s follows to %s", f"{nj:,}", f"{nd:,}", f"{nf:,}", out)
+    return {"judgements": nj, "descriptions": nd, "follows": nf}

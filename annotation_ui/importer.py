@@ -6,6 +6,9 @@ joined with ``routes.jsonl`` (headings), ``graph/nodes.parquet`` (coordinates),
 ``panos/index.parquet`` (images) and ``graph/edges.parquet`` (the road layer of
 the map and the street names the checks look for). Each item's payload holds
 everything its page shows, so the app needs only the images at run time.
+Follow items (instructions to follow through the street view) come from the
+stored route descriptions or from a release's instructions; their payload also
+holds the ground-truth route, which the page never sees.
 Import is idempotent: items are keyed by (region, kind, key).
 """
 
@@ -270,8 +273,8 @@ def import_region(s: Session, data_dir: str | Path, region: str, *, qual_subrout
 def publish(s: Session, *, region: str, kind: str, workers_per_item: int, reward_cents: int,
             name: str | None = None) -> tuple[Batch, int]:
     """Give every item of ``kind`` at least ``workers_per_item`` slots; return the batch and new slot count."""
-    if kind not in ("rank", "describe"):
-        msg = f"Only 'rank' and 'describe' items are published, got {kind!r}."
+    if kind not in ("rank", "describe", "follow"):
+        msg = f"Only 'rank', 'describe' and 'follow' items are published, got {kind!r}."
         raise ValueError(msg)
     if not 1 <= int(workers_per_item) <= 100:
         msg = f"Workers per item must be 1-100, got {workers_per_item!r}."
@@ -280,8 +283,10 @@ def publish(s: Session, *, region: str, kind: str, workers_per_item: int, reward
                   workers_per_item=int(workers_per_item), reward_cents=int(reward_cents))
     s.add(batch)
     s.flush()
+    # An ``excluded`` row (a description's author kept off its follow item) is not a slot.
     counts = dict(s.execute(
-        sa.select(Item.id, sa.func.count(Assignment.id)).outerjoin(Assignment, Assignment.item_id == Item.id)
+        sa.select(Item.id, sa.func.count(Assignment.id))
+        .outerjoin(Assignment, sa.and_(Assignment.item_id == Item.id, Assignment.status != "excluded"))
         .where(Item.region == region, Item.kind == kind).group_by(Item.id)).all())
     maxslot = dict(s.execute(sa.select(Assignment.item_id, sa.func.max(Assignment.slot))
                              .join(Item, Item.id == Assignment.item_id)
@@ -331,3 +336,163 @@ def gold_from_consensus(s: Session, *, region: str, min_votes: int = 3) -> int:
     s.flush()
     log.info("Promoted %s ranking pairs to gold (%s or more agreeing approved judgements).", f"{added:,}", min_votes)
     return added
+
+
+# -- follow items ---------------------------------------------------------------------
+@dataclass
+class FollowReport:
+    region: str
+    items: int = 0
+    excluded: int = 0
+    skipped: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        return (f"Made {self.items:,} follow items for region {self.region!r} ({len(self.skipped):,} skipped); "
+                f"{self.excluded:,} describers kept off the instructions of routes they described.")
+
+
+def exclude_worker(s: Session, item_id: int, worker_id: str) -> bool:
+    """Keep ``worker_id`` off ``item_id`` for good: an ``excluded`` assignment row in their name.
+
+    The claim never hands out an excluded row (it has no batch and is not open), and
+    a worker is never offered an item they hold a row of, so this is the whole rule.
+    Returns False when the worker already has a row for the item.
+    """
+    if s.scalar(sa.select(Assignment.id).where(Assignment.item_id == item_id, Assignment.worker_id == worker_id)):
+        return False
+    low = s.scalar(sa.select(sa.func.min(Assignment.slot)).where(Assignment.item_id == item_id))
+    s.add(Assignment(id=new_id("x"), item_id=item_id, batch_id=None, kind="follow", slot=min(-1, (low or 0) - 1),
+                     status="excluded", worker_id=worker_id, lease_count=0))
+    s.flush()
+    return True
+
+
+def describers_of(s: Session, region: str, route_id: str) -> list[str]:
+    """Return the app workers who submitted a description of ``route_id`` (they know the route)."""
+    from .models import Submission
+
+    return sorted(set(s.scalars(sa.select(Submission.worker_id).join(Item, Item.id == Submission.item_id)
+                                .where(Item.region == region, Item.kind == "describe", Item.key == route_id))))
+
+
+def _exclude_describers(s: Session, item: Item, region: str, route_id: str, extra: list[str] = ()) -> int:
+    return sum(exclude_worker(s, item.id, w) for w in sorted(set(describers_of(s, region, route_id)) | set(extra)))
+
+
+def _gold_length(graph, nodes: list[int], fallback: float) -> float:
+    if graph is not None:
+        try:
+            length = graph.path_length(nodes)
+        except (KeyError, ValueError):
+            length = 0.0
+        if length > 0:
+            return round(length, 3)
+    return float(fallback or 0.0)
+
+
+def follow_items_from_descriptions(s: Session, *, region: str, data_dir: str | Path,
+                                   reviews: tuple[str, ...] = ("pending", "approved"),
+                                   per_route: int | None = None) -> FollowReport:
+    """Make one follow item per stored route description in ``reviews`` (idempotent; the caller commits).
+
+    ``per_route`` keeps only the first that many descriptions of each route (the
+    offline demo follows one per route to stay quick).
+
+    The item's key is the description's export id (``desc-<assignment>``); its payload
+    holds the instruction (D1 L1 D2 L2 ... as the curate stage assembles it), the
+    route's nodes (the ground truth, never sent to a page), the start heading and the
+    route length. Every worker who described the same route is kept off the item.
+    """
+    from pipeline.curate import assemble_instruction
+
+    from .models import Submission
+    from .navigation import GraphMissingError, region_graph
+
+    check_region_name(region)
+    rep = FollowReport(region=region)
+    try:
+        graph = region_graph(data_dir, region)
+    except GraphMissingError:
+        graph = None  # lengths come from the route records; the follow page needs the graph anyway
+    rows = s.execute(sa.select(Submission, Item).join(Item, Item.id == Submission.item_id)
+                     .where(Item.region == region, Item.kind == "describe", Submission.review.in_(list(reviews)))
+                     .order_by(Submission.id)).all()
+    taken: dict[str, int] = defaultdict(int)
+    for sub, item in rows:
+        if per_route is not None and taken[item.key] >= per_route:
+            continue
+        taken[item.key] += 1
+        p = item.payload
+        landmarks = list(sub.answer.get("landmarks") or [])
+        directions = list(sub.answer.get("directions") or [])
+        gold = [int(st["node"]) for st in p.get("steps") or []]
+        if len(gold) < 2 or not landmarks or len(landmarks) != len(directions):
+            rep.skipped.append(f"description of submission {sub.id} has no route or no texts")
+            continue
+        if graph is not None and not all(graph.has_node(n) for n in gold):
+            rep.skipped.append(f"route {item.key!r} is not in the region's graph")
+            continue
+        ins = assemble_instruction(landmarks, directions)
+        payload = {
+            "origin": "description", "description_id": f"desc-{sub.assignment_id}",
+            "description_submission_id": sub.id, "describer": sub.worker_id, "description_source": sub.source,
+            "route_id": item.key, "region": region, "level": len(landmarks), "instruction": ins["text"],
+            "parts": [{"direction": d, "landmark": lm} for d, lm in zip(directions, landmarks)],
+            "gold": gold, "start_node": gold[0], "start_heading": float(p["steps"][0].get("heading") or 0.0),
+            "gold_length_m": _gold_length(graph, gold, p.get("length_m")),
+        }
+        fitem = _upsert_item(s, region, "follow", payload["description_id"], payload)
+        s.flush()
+        rep.excluded += _exclude_describers(s, fitem, region, item.key, [sub.worker_id])
+        rep.items += 1
+    log.info(rep.summary())
+    return rep
+
+
+def follow_items_from_release(s: Session, release_dir: str | Path, *, region: str, data_dir: str | Path,
+                              split: str = "test", levels: tuple[int, ...] = (4,)) -> FollowReport:
+    """Make one follow item per release record of ``split`` at ``levels`` (idempotent; the caller commits).
+
+    The paper measured its Human row on the test split. Keys are
+    ``rel-<version>-<record id>``; describers of the record's route known to this
+    app are kept off it.
+    """
+    from pipeline.release import load_release
+
+    from .models import Submission
+    from .navigation import GraphMissingError, region_graph
+
+    check_region_name(region)
+    rel = load_release(release_dir)
+    version = str(rel.manifest.get("version") or Path(release_dir).name)
+    rep = FollowReport(region=region)
+    try:
+        graph = region_graph(data_dir, region)
+    except GraphMissingError:
+        graph = None
+    for level in levels:
+        for r in rel.records(split, int(level)):
+            gold = [int(n) for n in r.nodes]
+            if len(gold) < 2 or (graph is not None and not all(graph.has_node(n) for n in gold)):
+                rep.skipped.append(f"release record {r.id!r} has no route in the region's graph")
+                continue
+            desc_id = r.parent_id or r.id
+            # A release made from this app's export names the description it came from.
+            desc = (s.scalar(sa.select(Submission).where(Submission.assignment_id == desc_id[5:]))
+                    if desc_id.startswith("desc-") else None)
+            payload = {
+                "origin": "release", "release": version, "release_id": r.id, "split": split,
+                "description_id": desc_id, "description_submission_id": desc.id if desc else None,
+                "describer": desc.worker_id if desc else None,
+                "description_source": r.provenance, "route_id": r.route_id, "region": region, "level": r.level,
+                "instruction": r.instruction.text,
+                "parts": [{"direction": seg.direction, "landmark": seg.landmark} for seg in r.segments],
+                "gold": gold, "start_node": gold[0], "start_heading": float(r.start_heading),
+                "gold_length_m": _gold_length(graph, gold, r.extra.get("length_m")),
+            }
+            fitem = _upsert_item(s, region, "follow", f"rel-{version}-{r.id}", payload)
+            s.flush()
+            rep.excluded += _exclude_describers(s, fitem, region, r.route_id, [desc.worker_id] if desc else [])
+            rep.items += 1
+    log.info(rep.summary())
+    return rep

@@ -14,8 +14,9 @@ import sqlalchemy as sa
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
-#: Item kinds. ``qual_*`` items are only served inside a qualification attempt.
-KINDS = ("rank", "describe", "qual_rank", "qual_route")
+#: Item kinds. ``qual_*`` items are only served inside a qualification attempt;
+#: ``follow`` items are instructions a worker follows through the street view (``follow.py``).
+KINDS = ("rank", "describe", "follow", "qual_rank", "qual_route")
 REVIEW_STATES = ("pending", "approved", "rejected")
 
 
@@ -115,7 +116,9 @@ class Assignment(Base):
     batch_id: Mapped[int | None] = mapped_column(sa.ForeignKey("batches.id", ondelete="CASCADE"))
     kind: Mapped[str] = mapped_column(sa.String(16))
     slot: Mapped[int]
-    status: Mapped[str] = mapped_column(sa.String(16), default="open")  # open | leased | submitted
+    # open | leased | submitted | excluded (a worker who must never get this item: the
+    # author of the description a follow item is made from; never handed out)
+    status: Mapped[str] = mapped_column(sa.String(16), default="open")
     worker_id: Mapped[str | None] = mapped_column(sa.ForeignKey("workers.id"), index=True)
     leased_at: Mapped[dt.datetime | None]
     served_at: Mapped[dt.datetime | None]
@@ -151,6 +154,33 @@ class Submission(Base):
     feedback: Mapped[str | None] = mapped_column(sa.Text)
     reviewed_at: Mapped[dt.datetime | None]
     item: Mapped[Item] = relationship(lazy="joined")
+
+
+class FollowStep(Base):
+    """One server-checked move (or stop) of a follow task, in the order it was made.
+
+    Steps belong to one lease of an assignment (``lease_no`` is the assignment's
+    ``lease_count`` when the worker took it), so a task given back and taken
+    again starts from the start. UNIQUE (assignment, lease, n) makes a replayed
+    or double-clicked step land once.
+    """
+
+    __tablename__ = "follow_steps"
+    __table_args__ = (sa.UniqueConstraint("assignment_id", "lease_no", "n", name="uq_follow_steps_assignment_lease_n"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    assignment_id: Mapped[str] = mapped_column(sa.ForeignKey("assignments.id", ondelete="CASCADE"))
+    lease_no: Mapped[int]
+    worker_id: Mapped[str] = mapped_column(sa.ForeignKey("workers.id"), index=True)
+    n: Mapped[int]
+    action: Mapped[int]  # 0..7 = move i * 45 degrees relative to the heading, 8 = stop
+    from_node: Mapped[int]
+    to_node: Mapped[int]
+    heading_before: Mapped[float]
+    heading_after: Mapped[float]
+    length_m: Mapped[float]
+    server_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    t_s: Mapped[float]  # seconds since the task page was first served
+    client_ts_ms: Mapped[int | None] = mapped_column(sa.BigInteger)
 
 
 class QualificationAttempt(Base):

@@ -149,3 +149,28 @@ def near_duplicates(target: dict, others: Iterable[tuple[int, str, dict]], *, th
         if sim >= threshold:
             out.append({"submission_id": sid, "worker_id": worker_id, "similarity": round(sim, 3)})
     return sorted(out, key=lambda d: -d["similarity"])
+
+
+def follow_signals(*, time_s: float, step_gaps_s: Sequence[float], fast_s: float, fast_step_s: float,
+                   restarts: int, view_drags: int | None) -> dict:
+    """Return the quality signals of a follow walk (the same time-on-task signal as the other tasks).
+
+    ``step_gaps_s`` are the server-measured seconds between consecutive actions. A
+    walk whose median gap is under ``fast_step_s`` was clicked through without
+    looking; ``restarts`` counts earlier leases of the same task by the same worker
+    that have steps (a walk explored first, then given back and done again).
+    """
+    gaps = sorted(float(g) for g in step_gaps_s)
+    median = gaps[len(gaps) // 2] if gaps else None
+    sig: dict = {"time_s": round(float(time_s), 2), "fast": bool(time_s < fast_s),
+                 "median_step_s": round(median, 3) if median is not None else None,
+                 "fast_steps": bool(median is not None and len(gaps) >= 5 and median < fast_step_s),
+                 "restarts": int(restarts), "view_drags": view_drags}
+    sig["flagged"] = bool(sig["fast"] or sig["fast_steps"] or restarts)
+    return sig
+
+
+def followers_verdict(successes: Sequence[bool], *, min_followers: int) -> dict:
+    """Summarise the followers of one description; ``failed`` when most of enough of them missed the goal."""
+    n, ok = len(successes), sum(bool(x) for x in successes)
+    return {"n": n, "success": ok, "failed": bool(n >= max(1, min_followers) and 2 * (n - ok) > n)}

@@ -33,6 +33,9 @@ DEFAULTS: dict[str, object] = {
     "LEASE_RANK_S": 300,
     "LEASE_DESCRIBE_S": 1800,
     "WORKERS_PER_ITEM": 3,
+    # The home page's "N available" may be this many seconds old (counting the pool
+    # reads every open slot); a worker's own answers and new batches show at once.
+    "AVAILABLE_COUNT_MAX_AGE_S": 5.0,
     # Worker tickets (signed, carried in worker URLs so framed pages work
     # without third-party cookies).
     "TICKET_MAX_AGE_S": 3 * 24 * 3600,
@@ -40,9 +43,15 @@ DEFAULTS: dict[str, object] = {
     "REWARD_RANK_CENTS": 1,
     "REWARD_DESCRIBE_CENTS": 50,
     "TARGET_HOURLY_USD": 10.0,
+    # Following an instruction: about 2 minutes of clicking through the street view
+    # (the paper does not state its pay for the Human row; this keeps $10/h at 1.5 minutes).
+    "REWARD_FOLLOW_CENTS": 25,
     # Quality signals.
     "FAST_RANK_S": 1.5,
     "FAST_DESCRIBE_S": 45.0,
+    "FAST_FOLLOW_S": 20.0,
+    # A follow whose median time between steps is below this was not looked at.
+    "FAST_FOLLOW_STEP_S": 0.3,
     "NEAR_DUPLICATE_JACCARD": 0.8,
     # Review sampling per worker: the first N submissions, then one in EVERY.
     "REVIEW_SAMPLE_FIRST": 3,
@@ -51,6 +60,23 @@ DEFAULTS: dict[str, object] = {
     "TEXT_MAX_CHARS": 300,
     "LANDMARK_MIN_WORDS": 2,
     "DIRECTION_MIN_WORDS": 2,
+    # The follow task (paper section 5, the "Human" row of Table 3). The walk stops
+    # by itself once its length reaches BUDGET x the ground-truth route length (the
+    # paper's trajectory budget: 130%); success is stopping within SUCCESS_M of the
+    # goal (straight line, 100 m in the paper). MAX_STEPS_FACTOR bounds steps that
+    # cover no ground (a dead end) at that many times the route's steps, plus 20.
+    "FOLLOW_BUDGET": 1.3,
+    "FOLLOW_SUCCESS_M": 100.0,
+    "FOLLOW_MAX_STEPS_FACTOR": 3.0,
+    "FOLLOWERS_PER_ITEM": 2,
+    # Descriptions in these review states are turned into follow items.
+    "FOLLOW_FROM_REVIEW": ("pending", "approved"),
+    # A description is flagged for review once at least MIN followers followed it and
+    # more than half of them did not reach the goal.
+    "FOLLOW_FLAG_MIN_FOLLOWERS": 2,
+    # Off-route nodes without a stored panorama: render one on demand (cached under
+    # panos/on_demand/) when the region's panoramas come from the ``render`` stand-in.
+    "FOLLOW_RENDER_ON_DEMAND": True,
     # Qualification.
     "QUAL_GOLD_PAIRS": 4,
     "QUAL_GOLD_MIN_CORRECT": 0.75,

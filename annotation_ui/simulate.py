@@ -30,6 +30,13 @@ Ways to use it:
 - ``python -m annotation_ui.simulate --region NAME --out data/NAME/crowd/``, which writes
   ``descriptions.jsonl`` directly in the docs/ARTIFACTS.md format (review ``pending``), for
   when no app is running.
+
+The simulated *follower* (:class:`SimFollower`, :func:`run_simulated_followers`)
+walks the follow task through the app's step API. It is handed the ground-truth
+route by the harness (never by the page) and walks it with noise: wrong turns
+at crossings, usually noticed and walked back from, sometimes not, and early
+stops. ``--through-app`` runs it after the describers, so ``make demo`` writes
+``follows.jsonl`` and a Human-row stand-in, all ``source = simulated``.
 """
 
 from __future__ import annotations
@@ -565,6 +572,8 @@ class SimWorker:
         self.replay_bad = 0
         self.ticket: str | None = None
         self.stored: dict[str, list[str]] = {"rank": [], "describe": []}
+        # Where the app sent the browser after the last answer, when that is the next task.
+        self._next_task: dict[str, str] = {}
         self._conn: http.client.HTTPConnection | None = None
 
     # -- transport --------------------------------------------------------------------------
@@ -673,14 +682,18 @@ class SimWorker:
         ``double_submit`` posts the answer a second time (a double click); the app must
         store nothing more and answer with a redirect (counted in ``replays``/``replay_bad``).
         """
-        r = self.request("GET", self._w(f"next/{kind}"), label="next")
-        if r.status == 200:
-            return "none"
-        self._expect(r, 302, 303, what=f"asking for a {kind} task")
-        task_path = r.location or ""
-        if "/task/" not in task_path:
-            return "none"  # sent home (for instance, not qualified)
-        page_r = self._expect(self.request("GET", task_path, label=f"{kind}_page"), 200, what="the task page")
+        task_path = self._next_task.pop(kind, None)
+        page_r = self.request("GET", task_path, label=f"{kind}_page") if task_path else None
+        if page_r is None or page_r.status == 404:  # no next task yet, or it went to someone else meanwhile
+            r = self.request("GET", self._w(f"next/{kind}"), label="next")
+            if r.status == 200:
+                return "none"
+            self._expect(r, 302, 303, what=f"asking for a {kind} task")
+            task_path = r.location or ""
+            if "/task/" not in task_path:
+                return "none"  # sent home (for instance, not qualified)
+            page_r = self.request("GET", task_path, label=f"{kind}_page")
+        self._expect(page_r, 200, what="the task page")
         page = parse_page(page_r.text)
         f = _form(page, form_id="rank-form" if kind == "rank" else "describe-form")
         if f is None:
@@ -700,6 +713,8 @@ class SimWorker:
             return "lost"
         self._expect(r, 302, 303, what=f"submitting the {kind} task")
         self.stored[kind].append(task_path.rsplit("/", 1)[-1])
+        if r.location and "/task/" in r.location:
+            self._next_task[kind] = r.location  # the app handed out the next task with this answer
         if kind == "describe" and r.location and "/next/" not in r.location:
             self.request("GET", r.location, label="home")  # the browser follows to the "saved" page
         if double_submit:
@@ -891,6 +906,226 @@ def run_simulated_crowd(base_url: str, *, n_workers: int, seed: int, secret: str
     return summary
 
 
+# -- the simulated follower ------------------------------------------------------------------
+_FOLLOW_DATA_RE = re.compile(r'<script type="application/json" id="follow-data">(.*?)</script>', re.S)
+
+
+class SimFollower(SimWorker):
+    """A labelled stand-in follower: walks follow tasks through the app's step API, as follow.js does.
+
+    It is *not* a model of reading: it is handed the ground-truth route by
+    ``oracle(assignment_id) -> (gold nodes, start heading)`` (the harness reads it
+    from the app's database; the page never shows it) and walks it with noise,
+    so that the Human row, the flags and the export have something to work on:
+
+    - at a crossing it takes a wrong road with probability ``p_wrong``, walks on
+      for 1-3 more steps before noticing, then heads back to the route along the
+      shortest path and carries on; with probability ``p_lost`` it never notices,
+      wanders on (straight on mostly, a random road at crossings) and stops
+      somewhere after 5-60 steps, unless the budget ends the walk first;
+    - near the goal it stops up to two nodes early with probability ``p_early``;
+    - the app's budget ends a walk that strays too far.
+
+    It keeps its own copy of where it stands (the same ``navigation`` step as the
+    server) and checks it against the distance the app reports after every step.
+    Its workers are ``sim-`` workers, so every walk is stored ``source = simulated``.
+    """
+
+    def __init__(self, base_url: str, worker_id: str, *, seed: int, graph_dir: str | Path, oracle,
+                 p_wrong: float = 0.12, p_lost: float = 0.2, p_early: float = 0.1, **kw):
+        super().__init__(base_url, worker_id, seed=seed, graph_dir=graph_dir, **kw)
+        from .navigation import RegionGraph
+
+        g = Path(graph_dir)
+        self.graph = RegionGraph(pd.read_parquet(g / "nodes.parquet", columns=["node_id", "lat", "lon"]),
+                                 pd.read_parquet(g / "edges.parquet", columns=["u", "v", "length_m", "bearing_deg"]))
+        self.oracle = oracle
+        self.p_wrong, self.p_lost, self.p_early = p_wrong, p_lost, p_early
+        self.stored.setdefault("follow", [])
+        self.walks: list[dict] = []  # per walk: assignment, actions, wrong turns, outcome
+
+    def _action_to(self, node: int, heading: float, target: int | None) -> int:
+        """The action a person would press to take the road to ``target``: the one pointing along it."""
+        bearing = next((b for v, b in self.graph.roads(node) if v == target), None)
+        if bearing is None:
+            return 0
+        rel = (bearing - heading) % 360.0
+        for a in sorted(range(8), key=lambda i: abs((i * 45.0 - rel + 180.0) % 360.0 - 180.0)):
+            if self.graph.step(node, heading, a).node == target:
+                return a
+        return 0
+
+    def _back_to_route(self, node: int, gold: list[int], progress: int) -> int | None:
+        """The next node on a shortest path from ``node`` back to the route, at or after ``progress``."""
+        import heapq
+
+        targets = {n: i for i, n in enumerate(gold) if i >= progress}
+        dist, prev, heap = {node: 0.0}, {}, [(0.0, node)]
+        while heap:
+            d, u = heapq.heappop(heap)
+            if u in targets and u != node:
+                hop = u
+                while prev.get(hop) != node:
+                    hop = prev[hop]
+                return hop
+            if d > dist.get(u, float("inf")) or d > 2000:
+                continue
+            for v, _ in self.graph.roads(u):
+                nd = d + self.graph.length.get((u, v), 0.0)
+                if nd < dist.get(v, float("inf")):
+                    dist[v], prev[v] = nd, u
+                    heapq.heappush(heap, (nd, v))
+        return None
+
+    def follow_task(self) -> str:
+        """Walk one follow task; return ``"stored"``, ``"none"`` (nothing left) or ``"lost"``."""
+        r = self.request("GET", self._w("follow/next"), label="next")
+        if r.status == 200:
+            return "none"
+        self._expect(r, 302, 303, what="asking for directions to follow")
+        path = r.location or ""
+        if "/follow/" not in path:
+            return "none"
+        page = self._expect(self.request("GET", path, label="follow_page"), 200, what="the follow page")
+        m = _FOLLOW_DATA_RE.search(page.text)
+        f = _form(parse_page(page.text), form_id="follow-form")
+        if not m or f is None:
+            msg = f"Simulated follower {self.worker_id}: the follow page has no walk data or form."
+            raise CrowdHTTPError(msg)
+        state = json.loads(m.group(1))
+        aid = path.rstrip("/").rsplit("/", 1)[-1]
+        gold, heading = self.oracle(aid)
+        # Seeded by the route, not the (random) assignment id: the same crowd walks the same way.
+        rng = random.Random(f"sim-follow:{self.seed}:{self.worker_id}:{gold[0]}:{gold[-1]}:{len(gold)}")
+        node, prev_node, progress, wander, walked, lost = gold[0], None, 0, 0, 0.0, None
+        log_walk = {"assignment_id": aid, "actions": [], "wrong_turns": 0}
+        fields = dict(f["fields"])
+        while True:
+            if self.fetch_media and state.get("image"):
+                self._media(state["image"])
+            if lost is None and node in gold[progress:]:
+                progress = gold.index(node, progress)
+                on_route = True
+            else:
+                on_route = False
+            left = len(gold) - 1 - progress
+            if lost is not None:  # never noticed the wrong turn
+                lost -= 1
+                roads = self.graph.roads(node)
+                ahead = [v for v, _ in roads if v != prev_node]
+                action = 8 if lost <= 0 else self._action_to(
+                    node, heading, rng.choice(ahead) if len(roads) >= 3 and ahead else None)
+            elif on_route and (left == 0 or (left <= 2 and rng.random() < self.p_early / 2)):
+                action = 8
+            elif on_route:
+                target = gold[progress + 1]
+                roads = [v for v, _ in self.graph.roads(node)]
+                if len(roads) >= 3 and rng.random() < self.p_wrong:
+                    others = [v for v in roads if v not in (target, prev_node)]
+                    if others:
+                        target = rng.choice(others)
+                        wander = rng.randint(1, 3)
+                        log_walk["wrong_turns"] += 1
+                        if rng.random() < self.p_lost:
+                            lost = rng.randint(5, 60)
+                action = self._action_to(node, heading, target)
+            elif wander > 0:
+                wander -= 1
+                action = 0
+            else:
+                action = self._action_to(node, heading, self._back_to_route(node, gold, progress))
+            self.think("step")
+            form = dict(fields, action=str(action), step_no=str(state["step_no"]),
+                        client_ts_ms=str(int(time.time() * 1000)), view_drags=str(rng.randint(0, 3)))
+            resp = self.request("POST", path + "/step", form=form, label="follow_step",
+                                headers={"Accept": "application/json"})
+            if resp.status == 409:
+                return "lost"
+            self._expect(resp, 200, what="a follow step")
+            data = json.loads(resp.text)
+            log_walk["actions"].append(action)
+            if data.get("done"):
+                self.request("GET", data["redirect"], label="home")
+                log_walk["stopped_by"] = data.get("stopped_by")
+                self.walks.append(log_walk)
+                self.stored["follow"].append(aid)
+                return "stored"
+            move = self.graph.step(node, heading, action)
+            prev_node, node, heading = node, move.node, move.heading_deg
+            walked += move.length_m
+            if abs(walked - float(data["walked_m"])) > 1.0:
+                msg = (f"Simulated follower {self.worker_id}: the app says {data['walked_m']} m walked, "
+                       f"its own count {walked:.1f} m; the two graphs differ.")
+                raise CrowdHTTPError(msg)
+            state = data
+
+
+def run_simulated_followers(base_url: str, *, n_workers: int, seed: int, graph_dir: str | Path, oracle,
+                            secret: str | None = None, prefix: str = "sim-", parallel: int = 1,
+                            fetch_media: bool = True, think=None, finish: bool = True, **follower_kw) -> dict:
+    """Act as ``n_workers`` simulated followers: arrive, qualify if asked, walk follow tasks until none are left.
+
+    Returns counts: workers, qualified, stored, lost, wrong turns, errors (first few messages).
+    """
+    from .platforms.selfhosted import make_invite_token
+
+    secret = secret or read_app_secret()
+    summary = {"workers": n_workers, "qualified": 0, "stored": 0, "lost": 0, "wrong_turns": 0, "errors": []}
+    lock = threading.Lock()
+
+    def one(i: int) -> None:
+        w = SimFollower(base_url, f"{prefix}{i + 1:03d}", seed=seed, graph_dir=graph_dir, oracle=oracle,
+                        fetch_media=fetch_media, think=think, **follower_kw)
+        try:
+            w.arrive(make_invite_token(w.worker_id, secret))
+            if not w.qualify():
+                return
+            with lock:
+                summary["qualified"] += 1
+            while True:
+                res = w.follow_task()
+                if res == "none":
+                    break
+                with lock:
+                    summary["stored" if res == "stored" else "lost"] += 1
+            with lock:
+                summary["wrong_turns"] += sum(x["wrong_turns"] for x in w.walks)
+            if finish:
+                w.finish()
+        except CrowdHTTPError as e:
+            with lock:
+                summary["errors"].append(str(e))
+        finally:
+            w.close()
+
+    if parallel <= 1:
+        for i in range(n_workers):
+            one(i)
+    else:
+        with ThreadPoolExecutor(max_workers=parallel) as ex:
+            list(ex.map(one, range(n_workers)))
+    summary["errors"] = summary["errors"][:10]
+    log.info("Simulated followers: %s of %s workers qualified; walked %s instructions (%s wrong turns taken)",
+             f"{summary['qualified']:,}", f"{n_workers:,}", f"{summary['stored']:,}", f"{summary['wrong_turns']:,}")
+    return summary
+
+
+def app_oracle(app):
+    """Return ``oracle(assignment_id) -> (gold nodes, start heading)`` reading the app's database (the harness's view)."""
+    def oracle(aid: str):
+        from .models import Assignment
+
+        s = app.extensions["t2n_db"]["sessionmaker"]()
+        try:
+            a = s.get(Assignment, aid)
+            p = a.item.payload
+            return [int(x) for x in p["gold"]], float(p["start_heading"])
+        finally:
+            s.close()
+
+    return oracle
+
+
 # -- the direct writer (no app) ---------------------------------------------------------------
 def simulated_records(routes: Sequence[Mapping], landmarks: Sequence[Mapping], graph_dir: str | Path, *,
                       seed: int, workers_per_route: int = 3, n_workers: int = 10,
@@ -948,8 +1183,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-describe", type=int, default=None, help="with --base-url: routes per worker (default all)")
     p.add_argument("--through-app", action="store_true",
                    help="start the app in-process on a free local port, import and publish the region, let the "
-                        "simulated workers describe every route through it over HTTP, then export the app's "
-                        "descriptions.jsonl to --out (what `make demo` runs)")
+                        "simulated workers describe every route through it over HTTP, then follow the stored "
+                        "descriptions (--followers), then export the app's descriptions.jsonl, follows.jsonl and "
+                        "follows_summary.json to --out (what `make demo` runs)")
+    p.add_argument("--followers", type=int, default=1,
+                   help="with --through-app: simulated followers per followed description (0: no follow pass)")
+    p.add_argument("--follows-per-route", type=int, default=1,
+                   help="with --through-app: descriptions of each route that are followed (0: all)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -965,7 +1205,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else region / "crowd"
     if args.through_app:
         try:
-            return _crowd_pass_through_app(args.region, out, n_workers=args.n_workers, seed=args.seed)
+            return _crowd_pass_through_app(args.region, out, n_workers=args.n_workers, seed=args.seed,
+                                           followers=args.followers, follows_per_route=args.follows_per_route or None)
         except (ValueError, FileNotFoundError, CrowdHTTPError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -994,13 +1235,18 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int) -> int:
+def _crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int, followers: int = 1,
+                            follows_per_route: int | None = 1) -> int:
     """Run the labelled simulated crowd through a real app on a local socket, then export.
 
     The app uses the region's own database (``data/<region>/crowd/annotations.db``
     unless DATABASE_URL says otherwise), so `make serve` afterwards shows these
-    submissions to the requester. Only ``descriptions.jsonl`` is copied to
-    ``out``: the ranking judgements of the demo come from ``simulate-rank``.
+    submissions to the requester. First the describers write every route; then,
+    with ``followers`` > 0, follow items are made from the stored descriptions
+    (the first ``follows_per_route`` of each route; None: all) and the simulated
+    followers walk them (never a route they described; no images fetched, to stay quick).
+    ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json`` are
+    copied to ``out``: the ranking judgements of the demo come from ``simulate-rank``.
     """
     import os
     import shutil
@@ -1010,7 +1256,8 @@ def _crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int
 
     from . import create_app
     from . import export as export_mod
-    from .cli import import_and_publish
+    from . import importer
+    from .cli import import_and_publish, make_follow_items, reward_for
 
     os.environ.setdefault("REGION", region)
     logging.getLogger("werkzeug").setLevel(logging.WARNING)  # one line per request is noise here
@@ -1031,18 +1278,34 @@ def _crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     base = f"http://127.0.0.1:{server.server_port}"
+    follow = {"stored": 0, "wrong_turns": 0, "errors": []}
     try:
         graph_dir = app.config["DATA_DIR"]
         graph = Path(graph_dir) / region / "graph"
+        has_graph = (graph / "nodes.parquet").exists()
         summary = run_simulated_crowd(base, n_workers=n_workers, seed=seed, secret=app.config["SECRET_KEY"],
-                                      graph_dir=graph if (graph / "nodes.parquet").exists() else None,
-                                      kinds=("describe",), parallel=2)
+                                      graph_dir=graph if has_graph else None, kinds=("describe",), parallel=2)
+        if followers > 0 and has_graph and not summary["errors"]:
+            with app.app_context():
+                s = app.extensions["t2n_db"]["sessionmaker"]()
+                try:
+                    make_follow_items(s, region, per_route=follows_per_route)  # the importer logs its summary
+                    importer.publish(s, region=region, kind="follow", workers_per_item=followers,
+                                     reward_cents=reward_for("follow"))
+                    s.commit()
+                finally:
+                    s.close()
+            follow = run_simulated_followers(base, n_workers=n_workers, seed=seed, graph_dir=graph,
+                                             oracle=app_oracle(app), secret=app.config["SECRET_KEY"], parallel=2,
+                                             fetch_media=False)
     finally:
         server.shutdown()
         thread.join(timeout=10)
-    if summary["errors"]:
-        msg = f"the simulated crowd hit errors in the app: {summary['errors'][:3]}"
+    errors = summary["errors"] + follow["errors"]
+    if errors:
+        msg = f"the simulated crowd hit errors in the app: {errors[:3]}"
         raise CrowdHTTPError(msg)
+    names = ("descriptions.jsonl", "follows.jsonl", "follows_summary.json")
     with app.app_context(), tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         s = app.extensions["t2n_db"]["sessionmaker"]()
         try:
@@ -1050,11 +1313,18 @@ def _crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int
         finally:
             s.close()
         out.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(Path(tmp) / "descriptions.jsonl", out / ".descriptions.jsonl.tmp")
-        os.replace(out / ".descriptions.jsonl.tmp", out / "descriptions.jsonl")
-    log.info("Simulated crowd pass through the app: %s workers qualified, %s route descriptions stored; "
-             "exported %s descriptions (source = simulated) -> %s", f"{summary['qualified']:,}",
-             f"{summary['stored']['describe']:,}", f"{counts['descriptions']:,}", out / "descriptions.jsonl")
+        # follows first, descriptions last: descriptions.jsonl is the file Make looks at.
+        for name in names[::-1]:
+            shutil.copyfile(Path(tmp) / name, out / f".{name}.tmp")
+            os.replace(out / f".{name}.tmp", out / name)
+    rows = [r for r in json.loads((out / "follows_summary.json").read_text())["rows"] if r["level"] == "all"]
+    row = "; ".join(f"{r['source']}: SPL {100 * r['spl']:.1f}%, NE {r['ne_m']:,.1f} m, SR {100 * r['success']:.1f}%"
+                    for r in rows) or "no walks"
+    log.info("Simulated crowd pass through the app: %s workers qualified, %s route descriptions stored, %s walks "
+             "(%s wrong turns); exported %s descriptions and %s follows (source = simulated) -> %s; Human-row "
+             "stand-in: %s", f"{summary['qualified']:,}", f"{summary['stored']['describe']:,}",
+             f"{follow['stored']:,}", f"{follow['wrong_turns']:,}", f"{counts['descriptions']:,}",
+             f"{counts['follows']:,}", out, row)
     return 0
 
 

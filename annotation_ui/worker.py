@@ -116,7 +116,16 @@ def _load_worker():
     if data is None:
         abort(403, description="This link has expired or is not valid. Please open the task again from your "
                                "invitation or from the crowd platform.")
-    row = db.session().execute(_WORKER_BY_ID, {"wid": data["w"]}).mappings().first()
+    conn = db.session().connection()
+    aid = (request.view_args or {}).get("aid") if request.endpoint == "worker.task" else None
+    if isinstance(aid, str) and len(aid) <= 32:
+        # The task page and its post: the worker and the task in one round trip.
+        row = conn.execute(_WORKER_AND_TASK, {"wid": data["w"], "aid": aid}).mappings().first()
+        if row is not None:
+            g.t2n_task = (aid, _task_from_row(row))
+            row = {c.name: row[c.name] for c in Worker.__table__.c}
+    else:
+        row = conn.execute(_WORKER_BY_ID, {"wid": data["w"]}).mappings().first()
     worker = WorkerRow(**row) if row is not None else None
     if worker is None:
         abort(403, description="This link is not valid. Please open the task again from your invitation.")
@@ -164,7 +173,7 @@ def _arrive(name: str):
         arrival = platform.arrival(request.args)
     except PlatformError as e:
         abort(403, description=str(e))
-    kind = request.args.get("kind") if request.args.get("kind") in ("rank", "describe") else None
+    kind = request.args.get("kind") if request.args.get("kind") in ("rank", "describe", "follow") else None
     if arrival.preview:
         return _preview(kind)
     s = db.session()
@@ -189,6 +198,10 @@ def _arrive(name: str):
 
 def _preview(kind: str | None):
     """MTurk preview: show a sample task; nothing is written, nothing can be submitted."""
+    if kind == "follow":
+        from .follow import preview_page
+
+        return preview_page()
     s = db.session()
     kinds = [kind] if kind else ["describe", "rank"]
     for k in kinds:
@@ -223,14 +236,20 @@ def home():
                max_attempts=int(current_app.config["QUAL_MAX_ATTEMPTS"]))
     if not needs_qual:
         cfg = current_app.config
+        age = float(cfg["AVAILABLE_COUNT_MAX_AGE_S"])
         ctx["offers"] = [
-            {"kind": "rank", "title": "Compare landmark pairs", "n": allocation.items_remaining(s, w.id, "rank", now),
+            {"kind": "rank", "title": "Compare landmark pairs",
+             "n": allocation.items_remaining(s, w.id, "rank", now, max_age_s=age),
              "pay": cfg["REWARD_RANK_CENTS"], "time": "about 5 seconds each",
              "held": allocation.active_lease(s, w.id, "rank")},
-            {"kind": "describe", "title": "Describe a route", "n": allocation.items_remaining(s, w.id, "describe", now),
+            {"kind": "describe", "title": "Describe a route",
+             "n": allocation.items_remaining(s, w.id, "describe", now, max_age_s=age),
              "pay": cfg["REWARD_DESCRIBE_CENTS"], "time": "about 3 minutes each",
              "held": allocation.active_lease(s, w.id, "describe")},
         ]
+        from .follow import home_offer
+
+        ctx["follow_offer"] = home_offer(s, w, now)
         ctx["n_done"] = s.scalar(sa.select(sa.func.count()).select_from(Submission).where(Submission.worker_id == w.id))
         ctx["finish_csrf"] = security.csrf_token("finish", w.id, w.id)
         ctx["return_csrf"] = {o["held"].id: security.csrf_token("task", o["held"].id, w.id)
@@ -275,6 +294,8 @@ def _check(token: str | None, purpose: str, bound: str):
 # -- real tasks ---------------------------------------------------------------------
 @bp.get("/w/<ticket>/next/<kind>")
 def next_task(kind: str):
+    if kind == "follow":
+        return redirect(url_for("follow.next_follow"), 303)
     if kind not in ("rank", "describe"):
         abort(404)
     _not_blocked()
@@ -300,15 +321,52 @@ def _own_assignment(aid: str) -> Assignment:
     return a
 
 
+class TaskRow(SimpleNamespace):
+    """An assignment with its item, as read for one task request (plain values)."""
+
+
+_A, _I = Assignment.__table__, Item.__table__
+_TASK_COLUMNS = [c.label(f"t_{c.name}") for c in (_A.c.id, _A.c.item_id, _A.c.kind, _A.c.status, _A.c.worker_id,
+                                                   _A.c.leased_at, _A.c.served_at)]
+_TASK_COLUMNS += [c.label(f"t_item_{c.name}") for c in (_I.c.region, _I.c.kind, _I.c.key, _I.c.payload, _I.c.gold)]
+_TASK_BY_ID = sa.select(*_TASK_COLUMNS).join_from(_A, _I, _I.c.id == _A.c.item_id).where(_A.c.id == sa.bindparam("aid"))
+_WORKER_AND_TASK = (sa.select(Worker.__table__, *_TASK_COLUMNS)
+                    .select_from(Worker.__table__.outerjoin(_A.join(_I, _I.c.id == _A.c.item_id),
+                                                            _A.c.id == sa.bindparam("aid")))
+                    .where(Worker.__table__.c.id == sa.bindparam("wid")))
+
+
+def _task_from_row(r) -> TaskRow | None:
+    if r["t_id"] is None:
+        return None
+    item = SimpleNamespace(id=r["t_item_id"], region=r["t_item_region"], kind=r["t_item_kind"], key=r["t_item_key"],
+                           payload=r["t_item_payload"], gold=r["t_item_gold"])
+    return TaskRow(id=r["t_id"], item_id=r["t_item_id"], kind=r["t_kind"], status=r["t_status"],
+                   worker_id=r["t_worker_id"], leased_at=r["t_leased_at"], served_at=r["t_served_at"], item=item)
+
+
+def _task_row(aid: str) -> TaskRow | None:
+    """Read an assignment and its item in one statement (the task page and its post need both)."""
+    if not isinstance(aid, str) or len(aid) > 32:
+        return None
+    pre = g.pop("t2n_task", None)  # read with the worker, in _load_worker
+    if pre is not None and pre[0] == aid:
+        return pre[1]
+    r = db.session().connection().execute(_TASK_BY_ID, {"aid": aid}).mappings().first()
+    return _task_from_row(r) if r is not None else None
+
+
 @bp.route("/w/<ticket>/task/<aid>", methods=["GET", "POST"])
 def task(aid: str):
     _not_blocked()
     s = db.session()
+    a = _task_row(aid)
     if request.method == "POST":
-        lost = _lost_post(aid)
+        lost = _lost_post(aid, a)
         if lost is not None:
             return lost
-    a = _own_assignment(aid)
+    if a is None or a.worker_id != g.worker.id or a.kind not in ("rank", "describe"):
+        abort(404, description="There is no such task for you. It may have been given to another worker.")
     if a.status == "submitted":
         return redirect(url_for("worker.home", done=a.kind, draft=a.id), 303)
     if request.method == "GET":
@@ -320,13 +378,15 @@ def task(aid: str):
     return _submit_describe(a)
 
 
-def _lost_post(aid: str):
+def _lost_post(aid: str, a=None):
     """A post for a task that ran out and went to someone else: show the worker their text (409).
 
     Only a worker holding a valid CSRF token for this very assignment gets here;
-    anyone else gets the plain 404 of ``_own_assignment``.
+    anyone else gets the plain 404 of ``_own_assignment``. ``a`` is the assignment
+    when the caller has read it already.
     """
-    a = db.session().get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
+    if a is None:
+        a = db.session().get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
     if a is None or a.worker_id == g.worker.id:
         return None
     try:
@@ -450,8 +510,18 @@ def _store(a: Assignment, answer: dict, *, keystrokes, paste_events, values=None
     n = w.n_submissions or 0
     every = max(1, int(cfg["REVIEW_SAMPLE_EVERY"]))
     sampled = bool(n < int(cfg["REVIEW_SAMPLE_FIRST"]) or n % every == 0 or signals.get("flagged"))
-    res = allocation.submit(s, a, w, answer=answer, time_s=time_s, keystrokes=keystrokes, paste_events=paste_events,
-                            signals=signals, sampled=sampled, now=now)
+    next_id = None
+    if a.kind == "rank" and g.ticket_data.get("p") != "mturk":
+        # The loop goes on to the next pair at once: take it in the answer's transaction
+        # and send the browser straight to its (stable, reloadable) task URL.
+        t = g.ticket_data
+        res, next_id = allocation.submit_and_claim(
+            s, a, w, answer=answer, time_s=time_s, keystrokes=keystrokes, paste_events=paste_events, signals=signals,
+            sampled=sampled, now=now, lease_s=_lease_s(a.kind), external_assignment_id=t.get("ea"),
+            external_task_id=t.get("et"))
+    else:
+        res = allocation.submit(s, a, w, answer=answer, time_s=time_s, keystrokes=keystrokes,
+                                paste_events=paste_events, signals=signals, sampled=sampled, now=now)
     if res.status == "lost":
         msg = ("Your time for this task ran out and it was given to another worker, so this answer could not be "
                "saved. Your text is still below; copy it if you want to keep it.")
@@ -462,7 +532,9 @@ def _store(a: Assignment, answer: dict, *, keystrokes, paste_events, values=None
     if g.ticket_data.get("p") == "mturk":
         return _handoff(a.id)
     if a.kind == "rank":
-        return redirect(url_for("worker.next_task", kind="rank"), 303)
+        if next_id is not None:
+            return redirect(url_for("worker.task", aid=next_id), 303)
+        return redirect(url_for("worker.next_task", kind="rank"), 303)  # says that nothing is left
     return redirect(url_for("worker.home", done="describe", draft=a.id), 303)
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import sqlite3
+import threading
 import time
 
 from flask import Flask, redirect, render_template_string, request
@@ -35,18 +36,18 @@ SCHEMA = ("CREATE TABLE IF NOT EXISTS submissions (id INTEGER PRIMARY KEY, worke
           "key TEXT NOT NULL UNIQUE, choice TEXT NOT NULL, created_at REAL NOT NULL)")
 
 
-_conn: sqlite3.Connection | None = None
+_local = threading.local()
 
 
 def _db() -> sqlite3.Connection:
-    """One connection per gunicorn worker process (sync workers serve one request at a time)."""
-    global _conn
-    if _conn is None:
-        _conn = sqlite3.connect(os.environ["ANCHOR_DB"], timeout=10, isolation_level=None)
-        _conn.execute("PRAGMA journal_mode=WAL")
-        _conn.execute("PRAGMA busy_timeout=10000")
-        _conn.execute("PRAGMA synchronous=NORMAL")
-    return _conn
+    """One connection per serving thread (a sync worker has one; a gthread worker several)."""
+    conn = getattr(_local, "conn", None)
+    if conn is None:
+        conn = _local.conn = sqlite3.connect(os.environ["ANCHOR_DB"], timeout=10, isolation_level=None)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA busy_timeout=10000")
+        conn.execute("PRAGMA synchronous=NORMAL")
+    return conn
 
 
 def init_db(path: str) -> None:

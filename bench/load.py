@@ -186,12 +186,17 @@ def postgres_cpu_s() -> float:
 class Server:
     """A gunicorn process group on 127.0.0.1 that this script started (and stops)."""
 
-    def __init__(self, app_spec: str, env: dict, *, workers: int, health: str, log_path: Path):
+    def __init__(self, app_spec: str, env: dict, *, workers: int, health: str, log_path: Path,
+                 worker_class: str = "gthread", threads: int = 4):
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         self.log = open(log_path, "w")
         cmd = [str(VENV_BIN / "gunicorn"), "-w", str(workers), "-b", f"127.0.0.1:{self.port}",
-               "--worker-class", "sync", "--backlog", "2048", "--timeout", "60", "--log-level", "warning", app_spec]
+               "--worker-class", worker_class, "--backlog", "2048", "--timeout", "60", "--log-level", "warning"]
+        if worker_class == "gthread":
+            # Kept-alive connections: a paced worker's next request reuses its socket.
+            cmd += ["--threads", str(threads), "--keep-alive", "10"]
+        cmd.append(app_spec)
         self.proc = subprocess.Popen(cmd, env={**os.environ, **env}, cwd=str(ROOT), stdout=self.log,
                                      stderr=subprocess.STDOUT, start_new_session=True)
         self._wait(health)
@@ -253,6 +258,14 @@ def _percentiles(xs: list[float]) -> dict:
     return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 1),
             "p95_ms": round(float(np.percentile(a, 95)), 1), "p99_ms": round(float(np.percentile(a, 99)), 1),
             "max_ms": round(float(a[-1]), 1)}
+
+
+def _loadavg() -> list[float] | None:
+    """Return the 1, 5 and 15 minute load averages (other work on the machine shows here)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def _anchor_clients(args) -> dict:
@@ -361,17 +374,36 @@ def _app_clients(args) -> dict:
         w.close()
 
     threads = [threading.Thread(target=loop, args=(i,)) for i in idents]
+    done = threading.Event()
+    probe = threading.Thread(target=_lag_probe, args=(done, out), daemon=True)
+    probe.start()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
+    done.set()
+    probe.join()
     out["client_cpu_s"] = time.process_time() - cpu0
     return out
 
 
+def _lag_probe(done: threading.Event, out: dict, period_s: float = 0.01) -> None:
+    """Record how late a 10 ms sleep wakes up in this client process.
+
+    A client thread that waits for the GIL or a CPU reads its response late, and the
+    latency it records grows by as much; this lag is that part, measured apart.
+    """
+    lags = []
+    while not done.is_set():
+        t0 = time.perf_counter()
+        time.sleep(period_s)
+        lags.append(max(0.0, time.perf_counter() - t0 - period_s))
+    out["client_lag"] = lags
+
+
 def _merge(results: list[dict]) -> dict:
     out = {"pairs": 0, "pairs_in_window": 0, "errors": 0, "client_cpu_s": 0.0, "lat": {}, "stored": {"rank": [], "describe": []},
-           "keys": [], "replays": 0, "replay_bad": 0, "lost": 0, "error_msgs": []}
+           "keys": [], "replays": 0, "replay_bad": 0, "lost": 0, "error_msgs": [], "client_lag": []}
     for r in results:
         for k in ("pairs", "pairs_in_window", "errors", "replays", "replay_bad", "lost", "client_cpu_s"):
             out[k] += r.get(k, 0)
@@ -385,6 +417,7 @@ def _merge(results: list[dict]) -> dict:
                 out["lat"].setdefault(k, []).extend(v)
         for k, v in (r.get("stored") or {}).items():
             out["stored"][k] += v
+        out["client_lag"] += r.get("client_lag", [])
     return out
 
 
@@ -480,6 +513,11 @@ def check_counts(before: dict, after: dict, acked: dict) -> dict:
 
 
 # -- phases -----------------------------------------------------------------------------------
+def server_opts(args) -> dict:
+    """The gunicorn settings of a run: the same for the app and the anchor."""
+    return {"worker_class": args.worker_class, "threads": args.threads}
+
+
 def saturation(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) -> dict:
     inst = tmp / f"inst-{label}"
     prepare_db(data_dir, db_url, inst, workers_per_item=args.workers_per_item)
@@ -491,12 +529,12 @@ def saturation(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) ->
 
     init_db(str(anchor_db))
     app = Server("annotation_ui:create_app()", app_env(data_dir, db_url, inst), workers=args.gunicorn_workers,
-                 health="/api/health", log_path=tmp / f"app-{label}.log")
+                 health="/api/health", log_path=tmp / f"app-{label}.log", **server_opts(args))
     try:
         idents = sign_in(app.base_url, n_clients, prefix="sim-sat-", graph_dir=graph_dir, seed=args.seed)
         before = count_db(db_url)
         anchor = Server("bench._anchor_app:app", {"ANCHOR_DB": str(anchor_db)}, workers=args.gunicorn_workers,
-                        health="/health", log_path=tmp / f"anchor-{label}.log")
+                        health="/health", log_path=tmp / f"anchor-{label}.log", **server_opts(args))
         try:
             t0 = time.time() + 1.0
             names = [f"anchor-{i:03d}" for i in range(n_clients)]
@@ -537,6 +575,7 @@ def saturation(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) ->
                       "client_cpu_ms_per_pair": round(1000 * r["client_cpu_s"] / max(1, r["pairs"]), 2),
                       "db": check_counts(before, after, r["stored"])}
         res["ratio_to_anchor"] = round(rate / res["anchor"]["pairs_per_s"], 3) if res["anchor"]["pairs_per_s"] else None
+        res["load_average"] = _loadavg()
         print(f"  app:    {res['app']['pairs_per_s']:,} pairs/s ({r['pairs']:,} pairs, errors {r['errors']}, "
               f"app CPU {res['app']['server_cpu_ms_per_pair']} ms/pair, postgres CPU "
               f"{res['app']['postgres_cpu_ms_per_pair']} ms/pair, "
@@ -551,7 +590,7 @@ def crowd(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) -> dict
     prepare_db(data_dir, db_url, inst, workers_per_item=args.workers_per_item)
     graph_dir = data_dir / "bench" / "graph"
     app = Server("annotation_ui:create_app()", app_env(data_dir, db_url, inst), workers=args.gunicorn_workers,
-                 health="/api/health", log_path=tmp / f"app-crowd-{label}.log")
+                 health="/api/health", log_path=tmp / f"app-crowd-{label}.log", **server_opts(args))
     try:
         idents = sign_in(app.base_url, args.crowd_workers, prefix="sim-crowd-", graph_dir=graph_dir, seed=args.seed)
         n_rank = int(round(args.crowd_workers * args.rank_share))
@@ -574,11 +613,14 @@ def crowd(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) -> dict
                "errors": r["errors"], "error_msgs": r["error_msgs"][:3], "lost_leases": r["lost"],
                "server_cores_busy": round(server_cores, 2),
                "client_cores_busy": round(r["client_cpu_s"] / max(1e-9, time.time() - w0), 2),
+               # How late the client processes themselves ran (GIL, CPU): part of every latency above.
+               "client_lag": _percentiles(r["client_lag"]), "load_average": _loadavg(),
                "latency_all": _percentiles(all_lat), "latency_pages_and_posts": _percentiles(pages),
                "latency": {k: _percentiles(v) for k, v in sorted(r["lat"].items())},
                "db": check_counts(before, after, r["stored"])}
         print(f"  crowd: {res['requests']:,} requests ({res['requests_per_s']}/s), p95 {res['latency_all'].get('p95_ms')} ms "
-              f"(pages and posts {res['latency_pages_and_posts'].get('p95_ms')} ms); stored {res['stored_rank']:,} "
+              f"(pages and posts {res['latency_pages_and_posts'].get('p95_ms')} ms; client lag p95 "
+              f"{res['client_lag'].get('p95_ms')} ms); stored {res['stored_rank']:,} "
               f"rank + {res['stored_describe']:,} routes; errors {r['errors']}; db {res['db']}", flush=True)
     finally:
         app.stop()
@@ -631,6 +673,9 @@ def main(argv: list[str] | None = None) -> int:
                         "may be lost on an OS crash); 'both' runs each")
     p.add_argument("--phase", choices=["saturation", "crowd", "both"], default="both")
     p.add_argument("--gunicorn-workers", type=int, default=4)
+    p.add_argument("--worker-class", choices=["gthread", "sync"], default="gthread",
+                   help="gunicorn worker class, for the app and the anchor alike (gthread keeps connections alive)")
+    p.add_argument("--threads", type=int, default=4, help="threads per gunicorn worker (gthread)")
     p.add_argument("--saturation-s", type=float, default=20.0)
     p.add_argument("--warm-s", type=float, default=3.0, help="first seconds of the saturation run not counted")
     p.add_argument("--client-procs", type=int, default=2)

@@ -27,8 +27,11 @@ STAGES: list[tuple[str, str, str]] = [
     ("landmarks", "pipeline.landmarks", "choose 3 landmarks per route with the submodular objective"),
     ("curate", "pipeline.curate", "clean and spell-check descriptions, flag guideline breaches"),
     ("export", "pipeline.export", "write the versioned dataset release"),
-    ("eval", "pipeline.evaluate", "score navigation predictions against a release (NE, SR, SPL, nDTW, SDTW, TC, SPD, SED)"),
+    ("evaluate", "pipeline.evaluate", "score navigation predictions or a baseline: SPL, NE, steps, SR, TC, SPD, SED, nDTW, SDTW"),
 ]
+
+#: Older stage names that still work.
+ALIASES: dict[str, list[str]] = {"evaluate": ["eval"]}
 
 
 #: Libraries that log their own timings at INFO; the CLI keeps them to warnings.
@@ -50,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="hide progress bars")
     sub = parser.add_subparsers(dest="stage", metavar="<stage>", title="stages")
     for name, module, help_ in STAGES:
-        p = sub.add_parser(name, help=help_, description=help_)
+        p = sub.add_parser(name, help=help_, description=help_, aliases=ALIASES.get(name, []))
         p.set_defaults(_module=module)
         try:
             mod = importlib.import_module(module)

@@ -142,6 +142,8 @@ class Inputs:
     files: dict[str, Path]
     hashes: dict[str, str]
     graph_dir: Path
+    #: The follow task's Human row (``crowd/follows_summary.json``), when the crowd export has one.
+    follows: dict | None = None
 
 
 def read_inputs(region_dir: Path) -> Inputs:
@@ -165,6 +167,9 @@ def read_inputs(region_dir: Path) -> Inputs:
         msg = f"The export of {str(region_dir)!r} lacks " + ", ".join(missing) + "."
         raise InputFileError(msg)
     files = {rel: region_dir / rel for rel in need}
+    follows = read_follow_summary(region_dir / "crowd" / "follows_summary.json")
+    if follows is not None:
+        files["crowd/follows_summary.json"] = region_dir / "crowd" / "follows_summary.json"
     pois = region_dir / "graph" / "pois.parquet"
     return Inputs(
         nodes=pd.read_parquet(region_dir / "graph" / "nodes.parquet"),
@@ -179,7 +184,49 @@ def read_inputs(region_dir: Path) -> Inputs:
         # Hashed as read, so the manifest describes exactly what this export used.
         hashes={rel: _sha256(p) for rel, p in sorted(files.items())},
         graph_dir=region_dir / "graph",
+        follows=follows,
     )
+
+
+def read_follow_summary(path: Path) -> dict | None:
+    """Read the follow task's Human row (``crowd/follows_summary.json``); None when there is none."""
+    import json
+
+    from ._errors import InputFileError
+
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        msg = f"{str(path)!r} is not readable JSON ({e}); export the crowd data again (`python -m annotation_ui export`)."
+        raise InputFileError(msg) from e
+    if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
+        msg = f"{str(path)!r} has no 'rows' list (see docs/ARTIFACTS.md); export the crowd data again."
+        raise InputFileError(msg)
+    return data
+
+
+def follow_rows_markdown(summary: dict) -> str:
+    """Return the Human row of the follow task as a Markdown table, beside the paper's."""
+    head = "| followers | level | walks | SPL % | NE m | success % | nDTW | steps |\n|---|---|---:|---:|---:|---:|---:|---:|"
+    lines = [head]
+
+    def pct(x):
+        return f"{100 * x:.1f}" if isinstance(x, (int, float)) else "-"
+
+    def num(x, fmt):
+        return format(x, fmt) if isinstance(x, (int, float)) else "-"
+
+    for r in summary.get("rows", []):
+        lines.append(f"| {r.get('source', '?')} | {r.get('level', '?')} | {r.get('n', 0):,} | {pct(r.get('spl'))} | "
+                     f"{num(r.get('ne_m'), ',.1f')} | {pct(r.get('success'))} | {num(r.get('ndtw'), '.3f')} | "
+                     f"{num(r.get('steps'), '.1f')} |")
+    paper = summary.get("paper_human_row") or {}
+    if paper:
+        lines.append(f"| paper (Table 3, people) | 4 | - | {pct(paper.get('spl'))} | {num(paper.get('ne_m'), ',.1f')} "
+                     f"| - | - | {num(paper.get('steps'), '.1f')} |")
+    return "\n".join(lines)
 
 
 def select_descriptions(inputs: Inputs, *, allow_unreviewed: bool) -> tuple[list[dict], Counter]:
@@ -634,7 +681,7 @@ def validate_croissant(path: Path) -> None:
 
 
 def datasheet(*, region: str, version: str, stats: dict, records: list[dict], manifest: dict, cfg: ExportConfig,
-              panos: dict, key_source: str) -> str:
+              panos: dict, key_source: str, follows_summary: dict | None = None) -> str:
     """Write a datasheet in the style of Gebru et al. (2021), from what the export knows."""
     n = len(records)
     sim = sum(1 for r in records if r["provenance"] == "simulated")
@@ -655,6 +702,16 @@ def datasheet(*, region: str, version: str, stats: dict, records: list[dict], ma
     left = manifest["left_out"]
     left_lines = "\n".join(f"  - {k}: {c:,}" for k, c in sorted(left.items())) or "  - none"
     prov = ", ".join(f"{p} ({c:,})" for p, c in panos["by_provider"].items()) or "none"
+    if follows_summary:
+        sim_rows = any(r.get("source") == "simulated" for r in follows_summary.get("rows", []))
+        follows = ("Other workers followed the instructions in the street view with the paper's nine actions and were "
+                   "scored with the evaluation metrics (`python -m pipeline evaluate`); descriptions most followers "
+                   "fail were flagged for review.\n\n" + follow_rows_markdown(follows_summary)
+                   + ("\n\n**Rows with `simulated` followers come from the toolkit's stand-in follower, which knows "
+                      "the true route and errs on purpose; they say nothing about the instructions' quality.**"
+                      if sim_rows else ""))
+    else:
+        follows = "No follow task was run for this release (no `crowd/follows_summary.json`)."
     return f"""# Datasheet: Talk2Nav-style release `{region}` {version}
 
 Following *Datasheets for Datasets* (Gebru et al., 2021).
@@ -695,6 +752,9 @@ Following *Datasheets for Datasets* (Gebru et al., 2021).
 - **Pay.** {pay}
 - **Review.** {'Only approved annotations are released.' if not manifest['allow_unreviewed'] else
   '**This release includes UNREVIEWED (pending) annotations (--allow-unreviewed, demo use).** Rejected ones are left out.'}
+
+## Validation: following the instructions
+{follows}
 
 ## Preprocessing and cleaning
 - Non-printable characters removed (control, zero-width, U+FFFD), whitespace and Unicode (NFC) normalised.
@@ -891,8 +951,15 @@ def _export_release(
             "A navigational description is the instruction assembled from 4 directional and 4 landmark descriptions.",
             f"Simulated records: {sum(r['provenance'] == 'simulated' for r in records):,} of {len(records):,}.",
         ]
+        human = None
+        if inputs.follows is not None:
+            human = {"rows": inputs.follows["rows"], "walks": inputs.follows.get("walks"),
+                     "paper_human_row": inputs.follows.get("paper_human_row"),
+                     "note": "The follow task's walks (crowd/follows_summary.json); rows with source = simulated "
+                             "are the toolkit's stand-in follower, not people."}
         _io.write_json(tmp / "stats.json", {"table1": stats["table1"], "values": stats["values"],
-                                            "levels": level_counts, "splits": counts, "notes": notes})
+                                            "levels": level_counts, "splits": counts, "notes": notes,
+                                            "human_follow": human})
         _io.write_text(tmp / "STATS.md", _stats.stats_markdown(stats, title=f"Statistics of `{region}` {version}", notes=notes))
 
         manifest = {
@@ -906,7 +973,8 @@ def _export_release(
         }
         lap("stats")
         _io.write_text(tmp / "DATASHEET.md", datasheet(region=region, version=version, stats=stats, records=records,
-                                                       manifest=manifest, cfg=cfg, panos=panos, key_source=key_source))
+                                                       manifest=manifest, cfg=cfg, panos=panos, key_source=key_source,
+                                                       follows_summary=inputs.follows))
         desc = (f"Talk2Nav-style long-range outdoor vision-and-language navigation routes in {region}: "
                 f"{len(records):,} descriptions of 4-landmark routes with landmark and directional sub-descriptions.")
         _io.write_json(tmp / "croissant.json", croissant_metadata(tmp, region=region, version=version, description=desc))

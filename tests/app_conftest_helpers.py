@@ -317,3 +317,35 @@ def count(app, model) -> int:
 
 def now_utc() -> dt.datetime:
     return dt.datetime.now(dt.timezone.utc)
+
+
+def describe_as(app, client, worker_id: str, route: str = f"{REGION}-0-0") -> int:
+    """Have ``worker_id`` describe routes through the app until ``route`` is done; return its submission id."""
+    from annotation_ui import db
+    from annotation_ui.models import Submission
+
+    base = qualified_worker(app, client, worker_id)
+    for _ in range(4):
+        path, html = claim(client, base, "describe")
+        rid = json.loads(re.search(r'id="route-data">(.*?)</script>', html, re.S).group(1))["route_id"]
+        r = client.post(path, data=route_form(html))
+        assert r.status_code == 303, r.get_data(as_text=True)
+        if rid == route:
+            with app.app_context():
+                s = db.session()
+                sid = s.scalar(sa.select(Submission.id).where(Submission.assignment_id == path.rsplit("/", 1)[-1]))
+                s.rollback()
+            return sid
+    raise AssertionError(f"{worker_id} was never offered {route}")
+
+
+def publish_follows(app, workers: int = 2) -> None:
+    """Make follow items from the stored descriptions and publish them."""
+    from annotation_ui import db, importer
+
+    with app.app_context():
+        s = db.session()
+        rep = importer.follow_items_from_descriptions(s, region=REGION, data_dir=app.config["DATA_DIR"])
+        assert rep.items >= 1
+        importer.publish(s, region=REGION, kind="follow", workers_per_item=workers, reward_cents=25)
+        s.commit()

@@ -38,10 +38,10 @@ def test_migrations_create_every_table_at_head(sapp):
     eng = sapp.extensions["t2n_db"]["engine"]
     names = set(sa.inspect(eng).get_table_names())
     assert {"regions", "batches", "items", "workers", "assignments", "submissions", "qualification_attempts",
-            "payments", "alembic_version"} <= names
-    assert db.current_revision(eng) == "0002"
+            "payments", "follow_steps", "alembic_version"} <= names
+    assert db.current_revision(eng) == "0003"
     db.upgrade(eng)  # a second upgrade is a no-op
-    assert db.current_revision(eng) == "0002"
+    assert db.current_revision(eng) == "0003"
 
 
 def test_models_match_the_migrations_and_downgrade_works(sapp):
@@ -58,7 +58,7 @@ def test_models_match_the_migrations_and_downgrade_works(sapp):
     command.downgrade(cfg, "0001")
     assert db.current_revision(eng) == "0001"
     command.upgrade(cfg, "head")
-    assert db.current_revision(eng) == "0002"
+    assert db.current_revision(eng) == "0003"
 
 
 def test_sqlite_runs_in_wal_mode_with_busy_timeout(app):
@@ -213,7 +213,8 @@ def test_export_writes_both_files_in_the_documented_format(sapp, tmp_path):
     out = tmp_path / "export"
     res = sapp.test_cli_runner().invoke(args=["export", "--out", str(out)])
     assert res.exit_code == 0, res.output
-    assert "Wrote 1 judgements and 1 descriptions" in res.output
+    assert "Wrote 1 judgements, 1 descriptions and 0 follows" in res.output
+    assert (out / "follows.jsonl").read_text() == ""
     j = [json.loads(x) for x in (out / "judgements.jsonl").read_text().splitlines()]
     d = [json.loads(x) for x in (out / "descriptions.jsonl").read_text().splitlines()]
     assert set(j[0]) >= {"pair_id", "image_a", "image_b", "winner", "worker_id", "assignment_id", "time_s",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import re
 
 import pytest
@@ -11,7 +12,7 @@ from app_conftest_helpers import app, client, runner  # noqa: F401  (fixtures)
 from app_conftest_helpers import (SECRET, arrive, claim, count, csrf_of, make_app, qualify_directly,
                                   qualified_worker, route_form)
 from annotation_ui import db
-from annotation_ui.models import Assignment, QualificationAttempt, Submission, Worker
+from annotation_ui.models import Assignment, Item, QualificationAttempt, Submission, Worker, utcnow
 
 
 def test_landing_page_without_an_invitation(client):
@@ -151,12 +152,67 @@ def test_ranking_records_the_served_order_the_choice_and_the_time(app, client):
     assert "describability" in html and "memorability" in html and "recognizability" in html
     assert 'id="choose-left"' in html and "<kbd>1</kbd>" in html
     r = client.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "left", "client_ms": "4200"})
-    assert r.status_code == 303 and r.headers["Location"].endswith("/next/rank")
+    # The answer's transaction also leased the next pair: the browser goes straight to it.
+    assert r.status_code == 303 and "/task/" in r.headers["Location"] and r.headers["Location"] != path
     with app.app_context():
         sub = db.session().scalar(sa.select(Submission))
         assert sub.answer["choice"] == "left"
         assert sub.answer["winner"] == sub.answer["served_left"] == sub.item.payload["left"]
         assert sub.answer["client_ms"] == 4200 and sub.time_s >= 0
+        nxt = db.session().get(Assignment, r.headers["Location"].rsplit("/", 1)[-1])
+        assert (nxt.status, nxt.worker_id, nxt.kind) == ("leased", "selfhosted:ranker", "rank")
+        assert nxt.item_id != sub.item_id and nxt.served_at is not None
+
+
+def test_ranking_answers_walk_the_pool_until_nothing_is_left(app, client):
+    base = qualified_worker(app, client, "walker")
+    path, html = claim(client, base, "rank")
+    seen, replays = [], 0
+    while "/task/" in path:
+        aid = path.rsplit("/", 1)[-1]
+        assert aid not in seen
+        seen.append(aid)
+        form = {"csrf_token": csrf_of(html, "rank-form"), "choice": "right"}
+        r = client.post(path, data=form)
+        assert r.status_code == 303
+        again = client.post(path, data=form)  # a double click stores nothing more
+        assert again.status_code == 303 and "/task/" not in again.headers["Location"]
+        replays += 1
+        path = r.headers["Location"]
+        page = client.get(path)
+        assert page.status_code == 200
+        html = page.get_data(as_text=True)
+    assert path.endswith("/next/rank") and "There are no more ranking tasks for you right now." in html
+    with app.app_context():
+        s = db.session()
+        items = s.scalars(sa.select(Submission.item_id).where(Submission.worker_id == "selfhosted:walker")).all()
+        n_items = s.scalar(sa.select(sa.func.count()).select_from(Item).where(Item.kind == "rank"))
+        assert len(items) == len(set(items)) == len(seen) == n_items == replays
+        assert s.get(Worker, "selfhosted:walker").n_submissions == n_items
+        held = s.scalar(sa.select(sa.func.count()).select_from(Assignment)
+                        .where(Assignment.worker_id == "selfhosted:walker", Assignment.status == "leased"))
+        assert held == 0
+
+
+def test_a_ranking_answer_resumes_a_lease_held_in_another_tab(app, client):
+    base = qualified_worker(app, client, "twotabs")
+    path, html = claim(client, base, "rank")
+    with app.app_context():
+        s = db.session()
+        # A second tab holds another pair: the answer sends the worker there, not to a third.
+        first = s.get(Assignment, path.rsplit("/", 1)[-1])
+        free = s.scalar(sa.select(Assignment).where(Assignment.kind == "rank", Assignment.status == "open",
+                                                    Assignment.item_id != first.item_id).limit(1))
+        now = utcnow()
+        free.status, free.worker_id, free.leased_at, free.served_at = "leased", "selfhosted:twotabs", now, now
+        free.lease_expires_at = now + dt.timedelta(seconds=30)
+        other = free.id
+        s.commit()
+    r = client.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "tie"})
+    assert r.status_code == 303 and r.headers["Location"].endswith(f"/task/{other}")
+    with app.app_context():
+        held = db.session().get(Assignment, other)
+        assert held.lease_expires_at > now + dt.timedelta(seconds=60)  # and its lease was extended
 
 
 def test_ranking_without_a_choice_is_refused_politely(app, client):

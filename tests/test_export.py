@@ -12,7 +12,7 @@ import pytest
 from jsonschema import Draft202012Validator
 
 from pipeline import _io, config, curate, export
-from pipeline._errors import EmptyRegionError
+from pipeline._errors import EmptyRegionError, InputFileError
 from pipeline._spell import SymSpellCorrector, protected_vocabulary
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -183,6 +183,35 @@ def test_datasheet_sections_and_simulated_share(release):
         assert section in ds
     assert "Share of simulated records: 10 of 10 (100.0 %)" in ds
     assert "Open Database License (ODbL)" in ds and "**Pay.**" in ds and "Median time per route description" in ds
+
+
+def test_release_without_a_follow_task_says_so(release):
+    out, _, _ = release
+    assert json.loads((out / "stats.json").read_text())["human_follow"] is None
+    assert "No follow task was run for this release" in (out / "DATASHEET.md").read_text()
+
+
+def test_follow_task_human_row_reaches_stats_and_datasheet(tmp_path):
+    region = make_region(tmp_path / "f", n_routes=3, write_images=False)
+    rows = [{"source": "human", "level": "4", "n": 6, "spl": 0.5, "ne_m": 140.25, "success": 0.6667, "ndtw": 0.41,
+             "sdtw": 0.3, "tc": 0.5, "spd_m": 150.0, "sed": 0.2, "steps": 48.5}]
+    summary = {"rows": rows, "walks": 6, "rejected_left_out": 0,
+               "paper_human_row": {"spl": 0.611, "ne_m": 124.5, "steps": 35.5}, "note": "n"}
+    _io.write_json(region / "crowd" / "follows_summary.json", summary)
+    out = region / "release" / "v1"
+    export.export_release(region, out, region="f", version="v1", progress=False)
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["human_follow"]["rows"] == rows and stats["human_follow"]["walks"] == 6
+    ds = (out / "DATASHEET.md").read_text()
+    assert "| human | 4 | 6 | 50.0 | 140.2 | 66.7 | 0.410 | 48.5 |" in ds
+    assert "| paper (Table 3, people) | 4 | - | 61.1 | 124.5 | - | - | 35.5 |" in ds
+    assert "stand-in follower" not in ds  # no simulated rows here
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert "crowd/follows_summary.json" in manifest["inputs"]
+    (region / "crowd" / "follows_summary.json").write_text("{not json")
+    with pytest.raises(InputFileError, match=r"follows_summary.json' is not readable JSON .*; export the crowd data again"):
+        export.export_release(region, region / "release" / "v2", region="f", version="v2", progress=False)
+    assert not (region / "release" / "v2").exists()
 
 
 def test_croissant_validates_and_lists_the_parquet_files(release):

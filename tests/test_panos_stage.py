@@ -414,3 +414,24 @@ def test_journal_drops_a_line_cut_by_a_kill_and_compacts_repeats(tmp_path, monke
     summary = stage.fetch_panoramas(jobs, routes, cfg, out_dir=out, provider=object())
     assert (summary["missing"], summary["written"]) == (2, 0)
     assert len((out / "journal.jsonl").read_text().splitlines()) == 2
+
+
+def test_the_corridor_is_the_off_route_nodes_within_reach_along_the_graph(tmp_path):
+    """``corridor_m``: nodes a follower reaches after a wrong turn get one north-centred job each."""
+    # A line 0-1-2-3 (the route is 0, 1) with a branch 1-4-5; every edge 10 m, both ways.
+    graph = tmp_path / "graph"
+    graph.mkdir()
+    nodes = {i: (LAT + i * D, LON) for i in range(6)}
+    pairs = [(0, 1), (1, 2), (2, 3), (1, 4), (4, 5)]
+    rows = [{"u": a, "v": b, "length_m": 10.0} for x, y in pairs for a, b in ((x, y), (y, x))]
+    pd.DataFrame(rows).to_parquet(graph / "edges.parquet", index=False)
+    route = [stage.NodeJob(0, *nodes[0], (90,)), stage.NodeJob(1, *nodes[1], (90, 180))]
+    assert stage.corridor_jobs(route, nodes, graph, 10.0) == [stage.NodeJob(2, *nodes[2], (0,)),
+                                                              stage.NodeJob(4, *nodes[4], (0,))]
+    assert [j.node_id for j in stage.corridor_jobs(route, nodes, graph, 25.0)] == [2, 3, 4, 5]
+    problems = []
+    try:
+        validate_config(PanosConfig(corridor_m=-1.0), where="test")
+    except PipelineError as e:
+        problems.append(str(e))
+    assert problems and "corridor_m must be 0 (off) to 1000 metres, got -1.0" in problems[0]

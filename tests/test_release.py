@@ -1,12 +1,10 @@
-"""The model side: typed records, the PyTorch dataset, action targets, and the graph environment."""
+"""The model side: typed records and the PyTorch dataset (the environment and metrics: test_env, test_evaluate)."""
 
 from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
 import pytest
 import torch
 
@@ -81,113 +79,6 @@ def test_dataset_items_for_sub_routes_and_collate(rel):
     short = 0 if len(a["actions"]) < len(b["actions"]) else 1
     if len(a["actions"]) != len(b["actions"]):
         assert batch["actions"][short, -1] == -100
-
-
-def test_ground_truth_actions_replay_the_route_in_the_environment(rel):
-    r, region = rel
-    edges = pd.read_parquet(r.root / "graph" / "edges.parquet")
-    genv = env.GraphEnv.from_edges(edges["u"], edges["v"], edges["bearing_deg"])
-    for rec in r.records("train") + r.records("test", 1):
-        visited = genv.rollout(env.State(rec.nodes[0], rec.start_heading), list(rec.actions))
-        assert visited == list(rec.nodes)
-
-
-@pytest.mark.parametrize(
-    ("bearing", "action"),
-    [(0.0, 0), (22.4, 0), (22.5, 1), (44.0, 1), (90.0, 2), (180.0, 4), (270.0, 6), (337.4, 7), (337.5, 0), (359.9, 0)],
-)
-def test_action_bins_are_45_degree_sectors(bearing, action):
-    assert env.action_from_bearing(bearing) == action
-
-
-def test_env_chooses_the_edge_with_minimal_angular_distance():
-    genv = env.GraphEnv({0: [(1, 10.0), (2, 100.0), (3, 200.0)]})
-    assert genv.step(env.State(0, 0.0), 0)[0].node == 1
-    assert genv.step(env.State(0, 0.0), 2)[0].node == 2  # 90: 100 is closest
-    assert genv.step(env.State(0, 0.0), 5)[0].node == 3  # 225: 200 is closest
-    assert genv.step(env.State(0, 0.0), 7)[0].node == 1  # 315: 10 is 55 away, 200 is 115
-    s, done = genv.step(env.State(0, 0.0), env.STOP)
-    assert done and s.node == 0
-    with pytest.raises(ValueError, match="An action is 0..8"):
-        genv.step(env.State(0, 0.0), 9)
-
-
-def test_actions_for_path_on_a_hand_built_square():
-    lat = np.array([60.0, 60.001, 60.001, 60.0])
-    lon = np.array([24.0, 24.0, 24.002, 24.002])
-    assert env.actions_for_path(lat, lon) == [0, 2, 4, 8]
-
-
-# ---------------------------------------------------------------- evaluation (pipeline.evaluate)
-
-D = 6_371_008.8 * np.radians(0.001)  # 0.001 degree of latitude: 111.195 m
-
-
-@pytest.fixture
-def line_graph():
-    from pipeline.evaluate import Graph
-
-    nodes = pd.DataFrame({"node_id": range(4), "lat": [60.0, 60.001, 60.002, 60.003], "lon": [24.0] * 4})
-    u = [0, 1, 1, 2, 2, 3]
-    v = [1, 0, 2, 1, 3, 2]
-    return Graph(nodes, pd.DataFrame({"u": u, "v": v, "length_m": [D] * 6}))
-
-
-def test_metrics_stopping_one_node_short(line_graph):
-    from pipeline.evaluate import score_episode
-
-    m = score_episode(line_graph, [0, 1, 2, 3], [0, 1, 2])
-    assert m["ne_m"] == pytest.approx(D, rel=1e-6) and m["ne_m"] > 100
-    assert m["success"] == 0 and m["spl"] == 0 and m["sdtw"] == 0
-    assert m["tc"] == 1  # node 2 is adjacent to the goal
-    assert m["spd_m"] == pytest.approx(D) and m["sed"] == pytest.approx(0.75)
-    assert m["ndtw"] == pytest.approx(np.exp(-D / (4 * 100)), rel=1e-6)
-
-
-def test_metrics_detour_that_ends_at_the_goal(line_graph):
-    from pipeline.evaluate import score_episode
-
-    m = score_episode(line_graph, [0, 1, 2, 3], [0, 1, 2, 3, 2, 3])
-    assert m["success"] == 1 and m["ne_m"] == pytest.approx(0, abs=1e-6)
-    assert m["spl"] == pytest.approx(3 / 5) and m["path_length_m"] == pytest.approx(5 * D)
-    assert m["ndtw"] == pytest.approx(np.exp(-D / 400), rel=1e-6) and m["sdtw"] == m["ndtw"]
-    assert m["sed"] == pytest.approx(1 - 2 / 6) and m["tc"] == 1
-
-
-def test_metrics_far_from_the_goal(line_graph):
-    from pipeline.evaluate import evaluate
-
-    out = evaluate(line_graph, [([0, 1, 2, 3], [0]), ([0, 1, 2, 3], [0, 1, 2, 3])])
-    assert out["episodes"] == 2 and out["success"] == 0.5 and out["tc"] == 0.5 and out["sed"] == 0.5
-    assert out["spd_m"] == pytest.approx(3 * D / 2) and out["spl"] == 0.5
-    assert "straight-line" in out["ne_kind"]
-
-
-def test_trajectory_off_the_graph_is_rejected(line_graph):
-    from pipeline.evaluate import score_episode
-
-    with pytest.raises(ValueError, match="from node 0 to node 2, which no edge joins"):
-        score_episode(line_graph, [0, 1, 2, 3], [0, 2, 3])
-
-
-def test_eval_stage_scores_gold_trajectories_and_actions_perfectly(rel, tmp_path, capsys):
-    import json
-
-    from pipeline import _io
-    from pipeline.__main__ import main
-
-    r, _ = rel
-    test = r.records("test")
-    preds = [{"id": test[0].id, "actions": list(test[0].actions)}] + [{"id": x.id, "trajectory": list(x.nodes)} for x in test[1:]]
-    _io.write_jsonl(tmp_path / "p.jsonl", preds)
-    out = tmp_path / "m.json"
-    assert main(["-q", "eval", "--release", str(r.root), "--predictions", str(tmp_path / "p.jsonl"), "--out", str(out)]) == 0
-    m = json.loads(out.read_text())
-    assert m["episodes"] == len(test) and m["missing_predictions"] == 0
-    assert m["success"] == m["spl"] == m["ndtw"] == m["tc"] == m["sed"] == 1.0 and m["ne_m"] == 0.0
-    _io.write_jsonl(tmp_path / "bad.jsonl", [{"id": "nope", "trajectory": [1]}])
-    assert main(["-q", "eval", "--release", str(r.root), "--predictions", str(tmp_path / "bad.jsonl")]) == 2
-    assert "id 'nope' is not in test level 4" in capsys.readouterr().err
 
 
 def test_per_step_memory_needs_a_release_exported_with_steps(rel, tmp_path):

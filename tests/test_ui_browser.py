@@ -2,8 +2,10 @@
 
 Covers qualification, ranking with the keyboard, one whole route description
 (stepping forward and back, typing, a validation round trip, submitting), an
-admin review with approve and reject-with-feedback, and an MTurk preview page.
-Screenshots of each step go to tests/artifacts/ui/.
+admin review with approve and reject-with-feedback, an MTurk preview page, and
+following directions through the street view (keys, button and picture clicks,
+a wrong turn into the corridor and off the imagery, looking around, stopping),
+with the requester's view of the walk. Screenshots of each step go to tests/artifacts/ui/.
 """
 
 from __future__ import annotations
@@ -306,3 +308,148 @@ def test_mturk_preview_page(live, page):
         s.rollback()
 
 
+
+
+# -- following the directions -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def follow_live(tmp_path_factory):
+    """An app on its own copy of testville, with one description to follow and corridor panoramas at (1, 1), (1, 3)."""
+    import pandas as pd
+    from PIL import Image
+    from werkzeug.serving import make_server
+
+    from app_conftest_helpers import REGION, describe_as, node_id, publish_follows
+
+    tmp = tmp_path_factory.mktemp("follow-ui")
+    app = make_app(tmp, own_data=True, FAST_FOLLOW_S=0.0)
+    panos = tmp / "data" / REGION / "panos"
+    (panos / "corridor" / "images").mkdir(parents=True)
+    rows = []
+    for n in (node_id(1, 1), node_id(1, 3)):
+        img = Image.new("RGB", (256, 128), (150, 190, 230))
+        from PIL import ImageDraw
+
+        d = ImageDraw.Draw(img)
+        d.rectangle([0, 64, 256, 128], fill=(110, 104, 96))
+        for i in range(6):
+            d.rectangle([i * 43 + 4, 30 + (i * 7) % 20, i * 43 + 36, 64], fill=(180 - i * 20, 120 + i * 15, 90))
+        d.text((120, 8), "N", fill=(0, 0, 0))
+        rel = f"corridor/images/render-{n}-h000.jpg"
+        img.save(panos / rel, quality=90)
+        rows.append({"node_id": n, "path": rel, "heading_deg": 0.0, "provider": "render"})
+    pd.DataFrame(rows).to_parquet(panos / "corridor" / "index.parquet", index=False)
+    client = app.test_client()
+    sid = describe_as(app, client, "ui-writer")
+    publish_follows(app)
+    srv = make_server("127.0.0.1", 0, app, threaded=True)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    yield app, f"http://127.0.0.1:{srv.server_port}", sid
+    srv.shutdown()
+    t.join(5)
+    srv.server_close()
+    app.extensions["t2n_db"]["engine"].dispose()
+
+
+def _walked(page) -> str:
+    return page.inner_text("#walk-position")
+
+
+def _move(page, do, metres: int) -> None:
+    """Do one action (a key or a click) and wait until the server's answer is on the page."""
+    do()
+    assert _poll(lambda: _walked(page).startswith(f"Walked {metres} m")), _walked(page)
+
+
+def test_following_directions_with_clicks_and_keys(follow_live, page):
+    app, base, desc_id = follow_live
+    page.goto(f"{base}/?token={invite_token('follow-browser')}")
+    qualify_directly(app, "follow-browser")
+    page.reload()
+    page.click("#go-follow")
+    page.wait_for_selector("#follow")
+    page.wait_for_load_state("load")
+    assert _poll(lambda: len(set(_canvas_signature(page))) > 3)  # the start view is drawn
+    shot(page, "18_follow_start")
+    text = page.inner_text("#instruction")
+    assert "Walk straight on and turn left at crossing 1" in text and "A tall yellow building" in text
+    assert page.query_selector("#map") is None and page.query_selector("#route-data") is None
+    assert "728 m" in page.inner_text("#budget-note") and "stops by itself" in page.inner_text("#budget-note")
+    assert page.is_visible("#move-0") and "road" in page.get_attribute("#move-0", "class")
+    assert "road" not in page.get_attribute("#move-2", "class")  # no road to the right at the start corner
+    assert page.query_selector_all("#chevrons .chevron")  # the road ahead is marked on the ground
+    _move(page, lambda: page.keyboard.press("ArrowUp"), 40)
+    # A wrong turn with a click on the left button: off the route, to (1, 1), where the corridor has a view.
+    sig_route = _canvas_signature(page)
+    _move(page, lambda: page.click("#move-6"), 80)
+    assert _poll(lambda: _canvas_signature(page) != sig_route and len(set(_canvas_signature(page))) > 3)
+    assert page.is_hidden("#no-imagery")
+    shot(page, "19_follow_off_route_corridor")
+    _move(page, lambda: page.keyboard.press("1"), 120)  # on to (2, 1): no panorama at all, and the page says so
+    assert _poll(lambda: page.is_visible("#no-imagery"))
+    shot(page, "20_follow_no_imagery")
+    _move(page, lambda: page.keyboard.press("5"), 160)  # turn back
+    assert page.is_hidden("#no-imagery")
+    _move(page, lambda: page.keyboard.press("ArrowUp"), 200)  # (0, 1), facing south
+    _move(page, lambda: page.keyboard.press("7"), 240)  # left: east again, on the route at (0, 2)
+    # A click (not a drag) in the middle of the picture walks straight on.
+    box = page.query_selector("#pano").bounding_box()
+    _move(page, lambda: page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] * 0.7), 280)
+    assert _poll(lambda: len(set(_canvas_signature(page))) > 3)
+    sig0 = _canvas_signature(page)
+    page.mouse.move(box["x"] + 400, box["y"] + 150)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 150, box["y"] + 150, steps=6)
+    page.mouse.up()
+    assert _poll(lambda: _canvas_signature(page) != sig0)  # the drag turned the view; nothing moved
+    assert _walked(page).startswith("Walked 280 m")
+    shot(page, "21_follow_looking_around")
+    _move(page, lambda: page.keyboard.press("ArrowUp"), 320)
+    _move(page, lambda: page.keyboard.press("ArrowUp"), 360)  # (0, 5), the corner
+    _move(page, lambda: page.keyboard.press("ArrowLeft"), 400)  # north
+    for k in range(4):
+        _move(page, lambda: page.keyboard.press("1"), 440 + 40 * k)
+    _move(page, lambda: page.keyboard.press("ArrowLeft"), 600)  # west along row 5
+    for k in range(3):
+        _move(page, lambda: page.keyboard.press("ArrowUp"), 640 + 40 * k)
+    page.keyboard.press("s")
+    assert _poll(lambda: page.is_visible("#stop-confirm"))
+    shot(page, "22_follow_stop_confirm")
+    page.keyboard.press("Escape")
+    assert page.is_hidden("#stop-confirm") and _walked(page).startswith("Walked 720 m")
+    page.keyboard.press("Enter")
+    assert _poll(lambda: page.is_visible("#stop-confirm"))
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#follow-saved")
+    shot(page, "23_follow_saved")
+    from annotation_ui.models import FollowStep, Submission
+
+    with app.app_context():
+        s = _db(app)
+        sub = s.scalar(sa.select(Submission).where(Submission.worker_id == "selfhosted:follow-browser",
+                                                   Submission.kind == "follow"))
+        a = sub.answer
+        assert a["stopped_by"] == "worker" and a["metrics"]["success"] == 1.0 and a["metrics"]["steps"] == 18
+        assert a["actions"] == [0, 6, 0, 4, 0, 6, 0, 0, 0, 6, 0, 0, 0, 0, 6, 0, 0, 0, 8]
+        assert [st["imagery"] for st in a["steps"]][:5] == ["route", "corridor", None, "corridor", "route"]
+        assert a["view_drags"] >= 1 and all(st["client_ts_ms"] for st in a["steps"])
+        assert s.scalar(sa.select(sa.func.count()).select_from(FollowStep)
+                        .where(FollowStep.assignment_id == sub.assignment_id)) == 19
+        follow_id = sub.id
+        s.rollback()
+    # The requester sees the walk on the description's page, and in the Human row.
+    page.goto(f"{base}/admin/")
+    page.fill("#password", PASSWORD)
+    page.click("#sign-in")
+    page.wait_for_selector("#human-row")
+    shot(page, "24_admin_human_row")
+    assert "human" in page.inner_text("#human-row")
+    page.goto(f"{base}/admin/submission/{desc_id}")
+    page.wait_for_selector(f"#followers-{desc_id}")
+    assert "selfhosted:follow-browser" in page.inner_text(f"#followers-{desc_id}")
+    shot(page, "25_admin_description_followers")
+    page.goto(f"{base}/admin/submission/{follow_id}")
+    page.wait_for_selector(".walk-fig")
+    assert "reached the goal" in page.inner_text("body")
+    shot(page, "26_admin_follow_walk")

@@ -99,6 +99,9 @@ class PanosConfig:
     jpeg_quality: int = 90
     workers: int = 0  # 0 = os.cpu_count() for the renderer, 16 for network providers
     radius_m: float = 50.0  # snap radius: no imagery within it means "missing"
+    # Also fetch one panorama per node within this many metres (along the graph) of a
+    # route, into panos/corridor/: what a follower sees after a wrong turn. 0 = off.
+    corridor_m: float = 0.0
     # HTTP behaviour (network providers).
     rate_per_s: float = 0.0  # 0 = the provider's default; negative = unlimited
     burst: int = 0  # token-bucket size; 0 = max(1, workers)
@@ -147,6 +150,8 @@ def validate_config(cfg: PanosConfig, *, where: str) -> None:
         problems.append(f"workers must be 0 (automatic) or positive, got {cfg.workers!r}")
     if cfg.radius_m <= 0:
         problems.append(f"radius_m must be positive, got {cfg.radius_m!r}")
+    if not 0 <= cfg.corridor_m <= 1000:
+        problems.append(f"corridor_m must be 0 (off) to 1000 metres, got {cfg.corridor_m!r}")
     if cfg.max_retries < 0:
         problems.append(f"max_retries must be 0 or more, got {cfg.max_retries!r}")
     if cfg.timeout_s <= 0:

@@ -14,6 +14,11 @@ record the index is rebuilt from), ``cache/`` (raw downloads by sha256) and
 ``summary.json`` (the counts; written last, only by a run that went through
 every node, so it is the file for Make to depend on).
 
+With ``corridor_m`` > 0 the nodes off the routes but within that distance of one
+(along the graph) also get one north-centred panorama each, in ``corridor/``
+with the same layout and files (its own index, journal and summary): the
+annotation app's follow task shows them after a wrong turn.
+
 Crash safety: every image is written to ``.tmp/``, decoded to prove it is whole
 and renamed into place; only then is its record appended to the journal (written
 through to the OS at once, fsync'ed in groups every ``JOURNAL_SYNC_S``; set
@@ -113,6 +118,16 @@ def run(args: argparse.Namespace) -> int:
     routes = load_routes(routes_path, limit=args.limit_routes)
     nodes = load_nodes(graph_dir)
     jobs = jobs_from_routes(routes, nodes, routes_path=routes_path)
+    if cfg.corridor_m > 0:
+        # Before the route pass, whose summary.json marks the whole stage as done.
+        t1 = time.perf_counter()
+        cjobs = corridor_jobs(jobs, nodes, graph_dir, cfg.corridor_m)
+        cs = fetch_panoramas(cjobs, [], cfg, out_dir=out_dir / "corridor", graph_dir=graph_dir,
+                             refetch_missing=bool(args.refetch_missing))
+        log.info("Corridor panoramas for %s nodes within %g m of a route: %s found, %s missing, %s failed; "
+                 "wrote %s images in %.1f s -> %s", f"{cs['nodes']:,}", cfg.corridor_m, f"{cs['found']:,}",
+                 f"{cs['missing']:,}", f"{cs['failed']:,}", f"{cs['written']:,}", time.perf_counter() - t1,
+                 out_dir / "corridor")
     summary = fetch_panoramas(
         jobs, routes, cfg, out_dir=out_dir, graph_dir=graph_dir, refetch_missing=bool(args.refetch_missing)
     )
@@ -240,6 +255,34 @@ def jobs_from_routes(routes: list[dict], nodes: dict[int, tuple[float, float]], 
         )
         raise InputFileError(msg)
     return [NodeJob(n, nodes[n][0], nodes[n][1], tuple(hs)) for n, hs in headings.items()]
+
+
+def corridor_jobs(route_jobs: list[NodeJob], nodes: dict[int, tuple[float, float]], graph_dir: Path,
+                  corridor_m: float) -> list[NodeJob]:
+    """One north-centred job (heading 0) per node off the routes but within ``corridor_m`` of one along the graph.
+
+    These are the nodes a follower reaches after a wrong turn (the annotation app's
+    follow task); the viewer turns a panorama to any heading, so one image per node is enough.
+    """
+    import pandas as pd
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    path = Path(graph_dir) / "edges.parquet"
+    try:
+        edges = pd.read_parquet(path, columns=["u", "v", "length_m"])
+    except (OSError, ValueError) as e:
+        msg = f"{str(path)!r} cannot be read for the panorama corridor ({e}); rebuild the graph."
+        raise InputFileError(msg) from e
+    n = max(nodes) + 1 if nodes else 0
+    on_route = sorted({j.node_id for j in route_jobs})
+    if not on_route or n == 0:
+        return []
+    adj = sp.csr_matrix((edges["length_m"].to_numpy(float), (edges["u"].to_numpy(), edges["v"].to_numpy())), shape=(n, n))
+    dist = dijkstra(adj, indices=on_route, limit=float(corridor_m), min_only=True)
+    near = np.flatnonzero(np.isfinite(dist))
+    keep = sorted(set(int(x) for x in near) - set(on_route))
+    return [NodeJob(x, nodes[x][0], nodes[x][1], (0,)) for x in keep if x in nodes]
 
 
 # --------------------------------------------------------------------------- journal

@@ -1,0 +1,568 @@
+"""The follow task: a worker reads an instruction and walks it through the street view.
+
+This is the paper's "Human" row (section 5, Table 3: SPL 61.1, navigation error
+124.5 m): a person sees the instruction and the start view, moves with the same
+nine actions as the models (``navigation.py``: eight moves at ``i * 45`` degrees
+relative to their heading, and stop) and stops where they think the route ends.
+The walk is scored with the models' metrics when it is stored, and it validates
+the description: descriptions whose followers mostly fail are flagged for review.
+
+Every move is checked on the server: the page says which action, the server
+computes the next node from the graph, logs the step (``FollowStep``: action,
+from/to node, headings, length, client and server time) and answers with what
+the worker now sees. The page never learns the route, the map or the node ids:
+the view is served by step number, already turned to face the walker's heading,
+from whichever store has that node (``imagery.py``). The walk stops by itself
+when its length reaches ``FOLLOW_BUDGET`` times the route's (the paper's 130%).
+
+URLs are ``/w/<ticket>/follow/...`` like the worker blueprint's, with the same
+ticket, qualification, CSRF (bound to the assignment) and platforms.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import math
+from dataclasses import dataclass
+
+import sqlalchemy as sa
+from flask import Blueprint, Response, abort, current_app, g, redirect, render_template, request, url_for
+from jinja2.utils import htmlsafe_json_dumps
+from sqlalchemy.exc import IntegrityError
+
+from . import allocation, db, importer, quality, security, worker
+from .imagery import region_imagery
+from .models import Assignment, FollowStep, Item, Submission, utcnow
+from .navigation import ACTION_NAMES, STOP, GraphMissingError, region_graph, sector_of
+
+bp = Blueprint("follow", __name__)
+# The worker blueprint's ticket handling: /w/<ticket>/ URLs, the worker loaded per request.
+bp.url_value_preprocessor(worker._pull_ticket)
+bp.url_defaults(worker._push_ticket)
+bp.before_request(worker._load_worker)
+
+VIEW_W, VIEW_H = 640, 320  # the page's canvas
+_LOST = ("Your time for this task ran out and it was given to another worker, so this walk could not be saved. "
+         "Thank you for your work; please take another task.")
+
+
+# -- the walk so far ---------------------------------------------------------------------
+@dataclass
+class Walk:
+    """Where a worker stands after the steps of the current lease."""
+
+    node: int
+    heading: float
+    walked_m: float
+    steps: list[FollowStep]
+    budget_m: float
+    max_steps: int
+    gold: list[int]
+    start_heading: float
+
+    @property
+    def n(self) -> int:
+        return len(self.steps)
+
+    def position(self, k: int) -> tuple[int, float]:
+        """Node and heading after ``k`` steps (0 = the start)."""
+        if k == 0:
+            return self.gold[0], self.start_heading
+        st = self.steps[k - 1]
+        return st.to_node, st.heading_after
+
+
+def _payload(a: Assignment) -> dict:
+    return a.item.payload
+
+
+def _walk(a: Assignment, steps: list[FollowStep]) -> Walk:
+    p = _payload(a)
+    cfg = current_app.config
+    gold = [int(x) for x in p["gold"]]
+    moves = [st for st in steps if st.action != STOP]
+    node, heading = (moves[-1].to_node, moves[-1].heading_after) if moves else (gold[0], float(p["start_heading"]))
+    return Walk(node=node, heading=heading, walked_m=sum(st.length_m for st in moves), steps=moves,
+                budget_m=round(float(cfg["FOLLOW_BUDGET"]) * float(p["gold_length_m"]), 1),
+                max_steps=int(math.ceil(float(cfg["FOLLOW_MAX_STEPS_FACTOR"]) * (len(gold) - 1))) + 20, gold=gold,
+                start_heading=float(p["start_heading"]))
+
+
+def _steps(s, a: Assignment) -> list[FollowStep]:
+    return list(s.scalars(sa.select(FollowStep).where(FollowStep.assignment_id == a.id,
+                                                      FollowStep.lease_no == a.lease_count).order_by(FollowStep.n)))
+
+
+def _graph(region: str):
+    try:
+        return region_graph(current_app.config["DATA_DIR"], region)
+    except GraphMissingError as e:
+        abort(503, description=f"This task cannot be shown right now: {e}")
+
+
+def _state(item: Item, walk: Walk, *, view_url: str | None) -> dict:
+    """What the page needs after ``walk.n`` steps: the view, the roads, the budget. No node ids, no route."""
+    graph = _graph(item.region)
+    img = region_imagery(current_app.config["DATA_DIR"], item.region).image_for(walk.node, walk.heading)
+    roads = sorted(round((b - walk.heading) % 360.0, 1) for _, b in graph.roads(walk.node))
+    return {
+        "step_no": walk.n, "walked_m": round(walk.walked_m, 1), "budget_m": walk.budget_m,
+        "steps_left": max(0, walk.max_steps - walk.n), "image": view_url if img is not None else None,
+        "roads": roads, "road_sectors": sorted({sector_of(r) for r in roads}),
+        "moves": [{"action": m["action"], "rel_deg": m["rel_deg"]} for m in graph.moves(walk.node, walk.heading)],
+        "done": False,
+    }
+
+
+def _json(obj, status: int = 200) -> Response:
+    return Response(htmlsafe_json_dumps(obj), status=status, mimetype="application/json")
+
+
+def _wants_json() -> bool:
+    return "application/json" in (request.headers.get("Accept") or "")
+
+
+def _own(aid: str) -> Assignment:
+    a = db.session().get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
+    if a is None or a.worker_id != g.worker.id or a.kind != "follow":
+        abort(404, description="There is no such task for you. It may have been given to another worker.")
+    return a
+
+
+def _knows_route(s, a: Assignment) -> bool:
+    """Did this worker describe the route (or write this very description)? Then they may not follow it."""
+    p = _payload(a)
+    return g.worker.id == p.get("describer") or g.worker.id in importer.describers_of(s, a.item.region, p["route_id"])
+
+
+# -- pages -------------------------------------------------------------------------------
+@bp.get("/w/<ticket>/follow/next")
+def next_follow():
+    worker._not_blocked()
+    s = db.session()
+    w = g.worker
+    if w.qualified_at is None and worker._needs_qualification(s):
+        return redirect(url_for("worker.home"), 303)
+    t = g.ticket_data
+    for _ in range(20):
+        a = allocation.claim(s, w.id, "follow", lease_s=int(current_app.config["LEASE_DESCRIBE_S"]),
+                             external_assignment_id=t.get("ea"), external_task_id=t.get("et"))
+        if a is None:
+            break
+        if not _knows_route(s, a):
+            return redirect(url_for("follow.task", aid=a.id), 303)
+        # A description of a route this worker described after the item was made: keep them off it.
+        allocation.give_back(s, a.id, w.id)
+        db.begin_write(s)
+        importer.exclude_worker(s, a.item_id, w.id)
+        s.commit()
+    return render_template("worker/message.html", title="No tasks left",
+                           message="There are no more directions to follow for you right now. Thank you!",
+                           home=True), 200
+
+
+@bp.get("/w/<ticket>/follow/<aid>")
+def task(aid: str):
+    worker._not_blocked()
+    s = db.session()
+    a = _own(aid)
+    if a.status == "submitted":
+        return redirect(url_for("follow.done", aid=a.id), 303)
+    allocation.mark_served(s, a)
+    walk = _walk(a, _steps(s, a))
+    state = _state(a.item, walk, view_url=url_for("follow.view", aid=a.id, n=walk.n))
+    s.rollback()
+    return _render(a.item, walk, state, mode="task", assignment=a,
+                   csrf=security.csrf_token("task", a.id, g.worker.id))
+
+
+def _render(item: Item, walk: Walk, state: dict, *, mode: str, assignment=None, csrf=None, status=200):
+    p = item.payload
+    cfg = current_app.config
+    return render_template(
+        "follow/follow.html", mode=mode, parts=p.get("parts") or [], instruction=p.get("instruction") or "",
+        state=state, csrf=csrf, assignment=assignment, budget_m=walk.budget_m,
+        budget_pct=round(100 * float(cfg["FOLLOW_BUDGET"])), success_m=float(cfg["FOLLOW_SUCCESS_M"]),
+        step_url=url_for("follow.step", aid=assignment.id) if assignment is not None else None,
+        heartbeat=url_for("api.heartbeat", ticket=g.ticket, aid=assignment.id) if assignment is not None else None,
+        view_w=VIEW_W, view_h=VIEW_H), status
+
+
+def preview_page():
+    """MTurk preview: the first instruction and its start view; nothing is written, nothing can be sent."""
+    s = db.session()
+    item = s.scalar(sa.select(Item).where(Item.kind == "follow").order_by(Item.id).limit(1))
+    if item is None:
+        return render_template("worker/message.html", title="Preview",
+                               message="There are no tasks to preview yet. Please check back later."), 200
+    p = item.payload
+    walk = Walk(node=int(p["gold"][0]), heading=float(p["start_heading"]), walked_m=0.0, steps=[],
+                budget_m=round(float(current_app.config["FOLLOW_BUDGET"]) * float(p["gold_length_m"]), 1),
+                max_steps=0, gold=[int(x) for x in p["gold"]], start_heading=float(p["start_heading"]))
+    state = _state(item, walk, view_url=url_for("follow.preview_view", item_id=item.id))
+    return _render(item, walk, state, mode="preview")
+
+
+@bp.get("/follow/preview/<int:item_id>.jpg")
+def preview_view(item_id: int):
+    item = db.session().get(Item, item_id)
+    if item is None or item.kind != "follow":
+        abort(404, description="There is no such image.")
+    p = item.payload
+    return _view_response(item.region, int(p["gold"][0]), float(p["start_heading"]))
+
+
+@bp.get("/w/<ticket>/follow/<aid>/view/<int:n>.jpg")
+def view(aid: str, n: int):
+    """The view after ``n`` steps of this walk (only steps already taken), turned to face the heading."""
+    s = db.session()
+    a = _own(aid)
+    walk = _walk(a, _steps(s, a))
+    s.rollback()
+    if n > walk.n:
+        abort(404, description="There is no such image.")
+    node, heading = walk.position(n)
+    return _view_response(a.item.region, node, heading)
+
+
+def _view_response(region: str, node: int, heading: float) -> Response:
+    data = view_jpeg(region, node, heading)
+    if data is None:
+        abort(404, description="There is no street view here.")
+    return Response(data, mimetype="image/jpeg")
+
+
+def view_jpeg(region: str, node: int, heading: float) -> bytes | None:
+    """Return the node's panorama as JPEG, rolled so that its centre column faces ``heading``.
+
+    A yaw is a horizontal roll of an equirectangular image: column ``c`` looks at
+    ``centre + ((c + 0.5) / W - 0.5) * 360``, so shifting by ``(heading - centre) / 360 * W``
+    columns re-centres it. Serving it turned means the page never needs (or sees)
+    which store an image came from.
+    """
+    import numpy as np
+    from PIL import Image
+
+    cfg = current_app.config
+    imagery = region_imagery(cfg["DATA_DIR"], region)
+    img = imagery.stored_image(node, heading) or imagery.cached_render(node)
+    if img is not None:
+        path, centre = imagery.panos / img.relpath, img.heading_deg
+    elif imagery.can_render and cfg["FOLLOW_RENDER_ON_DEMAND"]:
+        graph = _graph(region)
+        try:
+            path, centre = imagery.render(node, graph.lat[node], graph.lon[node]), 0.0
+        except FileNotFoundError:
+            return None
+    else:
+        return None
+    try:
+        with Image.open(path) as im:
+            arr = np.asarray(im.convert("RGB"))
+    except OSError:
+        return None
+    width = arr.shape[1]
+    shift = int(round(((heading - centre) % 360.0) / 360.0 * width)) % width
+    out = io.BytesIO()
+    Image.fromarray(np.roll(arr, -shift, axis=1)).save(out, format="JPEG", quality=85)
+    return out.getvalue()
+
+
+# -- stepping ----------------------------------------------------------------------------
+def _step_error(message: str, status: int):
+    if _wants_json():
+        return _json({"error": message, "status": status}, status)
+    return render_template("worker/message.html", title="Could not move", message=message, home=True), status
+
+
+@bp.post("/w/<ticket>/follow/<aid>/step")
+def step(aid: str):
+    """Apply one action (0..7 move, 8 stop) for the walker; answer with the new state (JSON) or a redirect."""
+    worker._not_blocked()
+    s = db.session()
+    a = s.get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
+    if a is None or a.kind != "follow":
+        return _step_error("There is no such task for you.", 404)
+    try:
+        security.check_csrf(request.form.get("csrf_token"), "task", a.id, g.worker.id)
+    except security.CSRFError:
+        if a.worker_id != g.worker.id:
+            return _step_error("There is no such task for you.", 404)
+        return _step_error("This page has expired or belongs to another task. Please reload it.", 400)
+    if a.worker_id != g.worker.id:
+        return _step_error(_LOST, 409)  # a valid token: this was theirs, and the lease went to someone else
+    if a.status == "submitted":
+        return _done_response(a)
+    action = worker._int(request.form.get("action"), None, lo=-1, hi=99)
+    if action is None or not 0 <= action <= STOP:
+        return _step_error("Please choose a direction to walk in, or stop.", 422)
+    step_no = worker._int(request.form.get("step_no"), -1, lo=-1, hi=10**6)
+    client_ts = worker._int(request.form.get("client_ts_ms"), None, hi=10**14)
+    steps = _steps(s, a)
+    walk = _walk(a, steps)
+    if step_no != walk.n:
+        # A replay, a double click or a second tab: apply nothing, show where the walker really is.
+        return _state_response(a, walk, stale=True)
+    if action == STOP:
+        return _finish(a, walk, "worker", client_ts=client_ts)
+    graph = _graph(a.item.region)
+    move = graph.step(walk.node, walk.heading, action)
+    if walk.walked_m + move.length_m > walk.budget_m + 1e-6:
+        # As in pipeline.env: a move past the budget is not made; the walk ends where it is.
+        return _finish(a, walk, "budget", client_ts=client_ts, refused=action)
+    now = utcnow()
+    start = a.served_at or a.leased_at or now
+    row = FollowStep(assignment_id=a.id, lease_no=a.lease_count, worker_id=g.worker.id, n=walk.n, action=action,
+                     from_node=walk.node, to_node=move.node, heading_before=walk.heading,
+                     heading_after=move.heading_deg, length_m=move.length_m, server_at=now,
+                     t_s=round(max(0.0, (now - start).total_seconds()), 3), client_ts_ms=client_ts)
+    db.begin_write(s)
+    # The step and the lease's extension land together, and only while the lease is this worker's.
+    held = s.execute(sa.update(Assignment).where(Assignment.id == a.id, Assignment.worker_id == g.worker.id,
+                                                 Assignment.status == "leased")
+                     .values(lease_expires_at=now + _lease())
+                     .execution_options(synchronize_session=False))
+    if held.rowcount != 1:
+        s.rollback()
+        return _after_lost(a, walk)
+    s.add(row)
+    try:
+        s.commit()
+    except IntegrityError:
+        s.rollback()  # the same step number arrived twice at once: the other one counts
+        return _state_response(a, _walk(a, _steps(s, a)), stale=True)
+    walk = _walk(a, steps + [row])
+    if walk.n >= walk.max_steps:
+        return _finish(a, walk, "step_limit", client_ts=client_ts)
+    return _state_response(a, walk)
+
+
+def _lease() -> dt.timedelta:
+    return dt.timedelta(seconds=int(current_app.config["LEASE_DESCRIBE_S"]))
+
+
+def _after_lost(a: Assignment, walk: Walk):
+    s = db.session()
+    cur = s.get(Assignment, a.id, populate_existing=True)
+    if cur is not None and cur.status == "submitted" and cur.worker_id == g.worker.id:
+        return _done_response(cur)
+    return _step_error(_LOST, 409)
+
+
+def _state_response(a: Assignment, walk: Walk, *, stale: bool = False):
+    if not _wants_json():
+        return redirect(url_for("follow.task", aid=a.id), 303)
+    state = _state(a.item, walk, view_url=url_for("follow.view", aid=a.id, n=walk.n))
+    state["stale"] = stale
+    db.session().rollback()
+    return _json(state)
+
+
+def _done_response(a: Assignment, stopped_by: str | None = None):
+    if stopped_by is None:
+        sub = db.session().scalar(sa.select(Submission).where(Submission.assignment_id == a.id))
+        stopped_by = (sub.answer or {}).get("stopped_by") if sub is not None else None
+    url = url_for("follow.done", aid=a.id, why=stopped_by)
+    if not _wants_json():
+        return redirect(url, 303)
+    msg = {"budget": "You have walked as far as this task allows, so the walk stopped here. It is saved.",
+           "step_limit": "You have taken as many steps as this task allows, so the walk stopped here. It is saved."
+           }.get(stopped_by or "", "Your walk is saved.")
+    return _json({"done": True, "redirect": url, "stopped_by": stopped_by, "message": msg})
+
+
+@bp.get("/w/<ticket>/follow/<aid>/done")
+def done(aid: str):
+    a = _own(aid)
+    if a.status != "submitted":
+        return redirect(url_for("follow.task", aid=a.id), 303)
+    if g.ticket_data.get("p") == "mturk":
+        return worker._handoff(a.id)
+    why = request.args.get("why") if request.args.get("why") in ("budget", "step_limit") else None
+    return redirect(url_for("worker.home", done="follow", why=why), 303)
+
+
+@bp.post("/w/<ticket>/follow/<aid>/return")
+def give_back(aid: str):
+    a = _own(aid)
+    worker._check(request.form.get("csrf_token"), "task", a.id)
+    allocation.give_back(db.session(), a.id, g.worker.id)
+    return redirect(url_for("worker.home"), 303)
+
+
+# -- finishing ---------------------------------------------------------------------------
+def _finish(a: Assignment, walk: Walk, stopped_by: str, *, client_ts: int | None, refused: int | None = None):
+    """Store the walk once (with its metrics and signals); update the description's followers."""
+    s = db.session()
+    cfg = current_app.config
+    now = utcnow()
+    start = a.served_at or a.leased_at or now
+    t_stop = round(max(0.0, (now - start).total_seconds()), 3)
+    if stopped_by == "worker":
+        stop_row = FollowStep(assignment_id=a.id, lease_no=a.lease_count, worker_id=g.worker.id, n=walk.n,
+                              action=STOP, from_node=walk.node, to_node=walk.node, heading_before=walk.heading,
+                              heading_after=walk.heading, length_m=0.0, server_at=now, t_s=t_stop,
+                              client_ts_ms=client_ts)
+        db.begin_write(s)
+        s.add(stop_row)
+        try:
+            s.commit()
+        except IntegrityError:
+            s.rollback()  # a second stop raced this one: whichever stores the answer, it is the same walk
+    graph = _graph(a.item.region)
+    imagery = region_imagery(cfg["DATA_DIR"], a.item.region)
+    trajectory = [walk.gold[0]]
+    for st in walk.steps:
+        if st.to_node != trajectory[-1]:
+            trajectory.append(st.to_node)
+    metrics = {k: (round(v, 4) if isinstance(v, float) else v)
+               for k, v in graph.score(walk.gold, trajectory, threshold_m=float(cfg["FOLLOW_SUCCESS_M"]),
+                                       extra=float(cfg["FOLLOW_BUDGET"]) - 1.0).items()}
+
+    def seen(node: int, heading: float) -> str | None:
+        img = imagery.image_for(node, heading)
+        return img.source if img is not None else None
+
+    steps = [{"n": st.n, "action": st.action, "action_name": ACTION_NAMES[st.action], "from_node": st.from_node,
+              "to_node": st.to_node, "heading_before": round(st.heading_before, 3),
+              "heading_after": round(st.heading_after, 3), "length_m": round(st.length_m, 3), "t_s": st.t_s, "server_at": st.server_at.isoformat().replace("+00:00", "Z"),
+              "client_ts_ms": st.client_ts_ms, "imagery": seen(st.to_node, st.heading_after)} for st in walk.steps]
+    if stopped_by == "worker":
+        steps.append({"n": walk.n, "action": STOP, "action_name": "stop", "from_node": walk.node, "to_node": walk.node,
+                      "heading_before": round(walk.heading, 3), "heading_after": round(walk.heading, 3),
+                      "length_m": 0.0, "t_s": t_stop, "server_at": now.isoformat().replace("+00:00", "Z"),
+                      "client_ts_ms": client_ts, "imagery": seen(walk.node, walk.heading)})
+    p = _payload(a)
+    answer = {
+        "stopped_by": stopped_by, "trajectory": trajectory, "actions": [st["action"] for st in steps],
+        "steps": steps, "path_length_m": round(walk.walked_m, 3), "budget_m": walk.budget_m,
+        "gold_length_m": float(p["gold_length_m"]), "start_imagery": seen(walk.gold[0], float(p["start_heading"])),
+        "lease_no": a.lease_count, "metrics": metrics,
+        # The move that would have gone past the budget (not made), when that ended the walk.
+        "refused_action": refused, "refused_t_s": t_stop if refused is not None else None,
+        "view_drags": worker._int(request.form.get("view_drags"), None, hi=10**6),
+    }
+    time_s = max(0.0, (now - start).total_seconds())
+    t = [st.t_s for st in walk.steps] + ([t_stop] if stopped_by == "worker" else [])
+    # Earlier leases of this item by this worker that have steps: explored, given back, walked again.
+    restarts = len(s.execute(sa.select(FollowStep.assignment_id, FollowStep.lease_no).distinct()
+                             .join(Assignment, Assignment.id == FollowStep.assignment_id)
+                             .where(Assignment.item_id == a.item_id, FollowStep.worker_id == g.worker.id,
+                                    sa.or_(FollowStep.assignment_id != a.id,
+                                           FollowStep.lease_no != a.lease_count))).all())
+    signals = quality.follow_signals(time_s=time_s, step_gaps_s=[b - x for x, b in zip(t, t[1:])],
+                                     fast_s=float(cfg["FAST_FOLLOW_S"]), fast_step_s=float(cfg["FAST_FOLLOW_STEP_S"]),
+                                     restarts=restarts, view_drags=answer["view_drags"])
+    signals["success"] = bool(metrics.get("success"))
+    w = g.worker
+    n_done = w.n_submissions or 0
+    every = max(1, int(cfg["REVIEW_SAMPLE_EVERY"]))
+    sampled = bool(n_done < int(cfg["REVIEW_SAMPLE_FIRST"]) or n_done % every == 0 or signals.get("flagged"))
+    res = allocation.submit(s, a, w, answer=answer, time_s=time_s, keystrokes=None, paste_events=None,
+                            signals=signals, sampled=sampled, now=now)
+    if res.status == "lost":
+        return _step_error(_LOST, 409)
+    if res.status == "stored":
+        update_followers(s, a.item_id)
+    return _done_response(a, stopped_by if res.status == "stored" else None)
+
+
+def update_followers(s, item_id: int) -> dict | None:
+    """Recount the followers of a follow item's description; flag the description when most of them failed.
+
+    Every walk made from the description counts (its full route and, from a
+    release, its sub-routes), except rejected ones. The description's row is
+    locked (``FOR UPDATE`` on PostgreSQL, the write lock on SQLite) while they are
+    counted, so two walks stored at once both count. Returns the verdict, or None
+    for items without a stored description (a release instruction made elsewhere).
+    """
+    item = s.get(Item, item_id)
+    sid = (item.payload or {}).get("description_submission_id") if item is not None else None
+    if not sid:
+        return None
+    db.begin_write(s)
+    desc = s.execute(sa.select(Submission.id, Submission.signals, Submission.sampled)
+                     .where(Submission.id == sid).with_for_update()).first()
+    if desc is None:
+        s.rollback()
+        return None
+    walks = [f for f in followers_of(s, s.get(Submission, sid)) if f["sub"].review != "rejected"]
+    verdict = quality.followers_verdict([bool(f["m"].get("success")) for f in walks],
+                                        min_followers=int(current_app.config["FOLLOW_FLAG_MIN_FOLLOWERS"]))
+    sig = dict(desc.signals or {})
+    sig["followers"] = verdict
+    sig["followers_failed"] = verdict["failed"]
+    if verdict["failed"]:
+        sig["flagged"] = True
+    s.execute(sa.update(Submission).where(Submission.id == desc.id)
+              .values(signals=sig, sampled=bool(desc.sampled or verdict["failed"]))
+              .execution_options(synchronize_session=False))
+    s.commit()
+    return verdict
+
+
+# -- for the other pages -----------------------------------------------------------------
+def home_offer(s, w, now) -> dict | None:
+    """The follow task's card on the worker's home page (None while no follow task was ever published)."""
+    if s.scalar(sa.select(Assignment.id).where(Assignment.kind == "follow", Assignment.batch_id.is_not(None))
+                .limit(1)) is None:
+        return None
+    held = allocation.active_lease(s, w.id, "follow")
+    return {"n": allocation.items_remaining(s, w.id, "follow", now), "held": held,
+            "pay": current_app.config["REWARD_FOLLOW_CENTS"],
+            "return_csrf": security.csrf_token("task", held.id, w.id) if held is not None else None}
+
+
+def followers_of(s, description: Submission) -> list[dict]:
+    """The walks made from a stored description (for its review page), oldest first."""
+    key = f"desc-{description.assignment_id}"
+    rows = s.execute(sa.select(Submission, Item).join(Item, Item.id == Submission.item_id)
+                     .where(Submission.kind == "follow", Item.kind == "follow", Item.region == description.item.region,
+                            sa.or_(Item.key == key, Item.key.like(f"rel-%-{key}"),
+                                   Item.key.like(f"rel-%-{key}/%")))
+                     .order_by(Submission.id)).all()
+    return [{"sub": sub, "item": item, "m": (sub.answer or {}).get("metrics") or {}} for sub, item in rows]
+
+
+def walk_figure(s, sub: Submission) -> dict | None:
+    """The ground truth and the walk in SVG coordinates (for the reviewer only; workers never see a map)."""
+    item = sub.item
+    try:
+        graph = region_graph(current_app.config["DATA_DIR"], item.region)
+    except GraphMissingError:
+        return None
+    gold = [int(x) for x in item.payload.get("gold") or []]
+    walk = [int(x) for x in (sub.answer or {}).get("trajectory") or []]
+    nodes = [n for n in gold + walk if graph.has_node(n)]
+    if not nodes:
+        return None
+    lat = [graph.lat[n] for n in nodes]
+    lon = [graph.lon[n] for n in nodes]
+    k = math.cos(math.radians(sum(lat) / len(lat)))
+    x0, x1, y0, y1 = min(lon) * k, max(lon) * k, min(lat), max(lat)
+    size, pad = 300.0, 12.0
+    scale = (size - 2 * pad) / max(x1 - x0, y1 - y0, 1e-9)
+
+    def pts(seq):
+        return " ".join(f"{pad + (graph.lon[n] * k - x0) * scale:.1f},{pad + (y1 - graph.lat[n]) * scale:.1f}"
+                        for n in seq if graph.has_node(n))
+
+    return {"size": size, "gold": pts(gold), "walk": pts(walk), "start": pts(gold[:1]).split(","),
+            "goal": pts(gold[-1:]).split(","), "stop": pts(walk[-1:]).split(",") if walk else None}
+
+
+def dashboard_follow(s) -> dict:
+    """The dashboard's follow figures: the Human row (rejected walks left out) and the flagged descriptions."""
+    from .navigation import human_row
+
+    rows = s.execute(sa.select(Submission.source, Submission.answer, Item.payload)
+                     .join(Item, Item.id == Submission.item_id)
+                     .where(Submission.kind == "follow", Submission.review != "rejected")).all()
+    results = [{"source": src, "level": (p or {}).get("level"), "metrics": (ans or {}).get("metrics")}
+               for src, ans, p in rows]
+    failed = sum(1 for sig in s.scalars(sa.select(Submission.signals).where(Submission.kind == "describe"))
+                 if (sig or {}).get("followers_failed"))
+    return {"human_row": human_row(results), "followers_failed": failed,
+            "budget_pct": round(100 * float(current_app.config["FOLLOW_BUDGET"])),
+            "success_m": float(current_app.config["FOLLOW_SUCCESS_M"])}

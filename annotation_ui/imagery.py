@@ -1,0 +1,174 @@
+"""The panorama a follower sees at a graph node, wherever it comes from.
+
+A follower leaves the route, and the ``panos`` stage stores imagery for route
+nodes only (``panos/index.parquet``) plus, when ``[panos] corridor_m`` is set,
+for the nodes within that distance of a route (``panos/corridor/index.parquet``).
+For any other node:
+
+- if the region's panoramas come from the ``render`` stand-in (``panos/summary.json``),
+  the node is rendered on demand with the same settings, north-centred, and cached
+  under ``panos/on_demand/<node // 1000>/render-<node>-h000.jpg`` (a pure function of
+  the node and the settings, so the cache can be deleted at any time); each render
+  is logged to ``panos/on_demand/index.jsonl`` with ``provider = render``;
+- otherwise there is no imagery, and the page says so.
+
+Every image is equirectangular with its centre column facing ``heading_deg``
+(compass degrees), so the viewer turns it to face the walker's heading.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+ON_DEMAND_DIR = "on_demand"
+
+
+@dataclass(frozen=True)
+class NodeImage:
+    relpath: str  # relative to data/<region>/panos
+    heading_deg: float  # compass bearing of the image's centre column
+    provider: str  # render | google | mapillary | folder
+    source: str  # route | corridor | on_demand
+
+
+def _index_rows(path: Path, source: str) -> dict[int, list[NodeImage]]:
+    import pandas as pd
+
+    out: dict[int, list[NodeImage]] = {}
+    if not path.exists():
+        return out
+    df = pd.read_parquet(path, columns=["node_id", "path", "heading_deg", "provider"])
+    for nid, rel, h, prov in zip(df["node_id"], df["path"], df["heading_deg"], df["provider"]):
+        if isinstance(rel, str) and rel:
+            out.setdefault(int(nid), []).append(NodeImage(rel, float(h) % 360.0, str(prov), source))
+    return out
+
+
+def _angle(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+class RegionImagery:
+    """Stored and on-demand panoramas of one region."""
+
+    def __init__(self, data_dir: str | Path, region: str):
+        self.root = Path(data_dir) / region
+        self.panos = self.root / "panos"
+        self.stored = _index_rows(self.panos / "index.parquet", "route")
+        for nid, imgs in _index_rows(self.panos / "corridor" / "index.parquet", "corridor").items():
+            self.stored.setdefault(nid, []).extend(imgs)
+        self.provider, self.settings = None, {}
+        summary = self.panos / "summary.json"
+        if summary.exists():
+            try:
+                d = json.loads(summary.read_text(encoding="utf-8"))
+                self.provider, self.settings = d.get("provider"), dict(d.get("settings") or {})
+            except (OSError, ValueError):
+                log.warning("%s cannot be read; on-demand rendering is off for %s", summary, region)
+        self._renderer = None
+        self._lock = threading.Lock()
+
+    @property
+    def can_render(self) -> bool:
+        return self.provider == "render" and (self.root / "graph" / "nodes.parquet").exists()
+
+    def stored_image(self, node: int, heading_deg: float) -> NodeImage | None:
+        """The stored panorama of ``node`` whose centre faces closest to ``heading_deg``, or None."""
+        imgs = self.stored.get(int(node))
+        if not imgs:
+            return None
+        return min(imgs, key=lambda im: (_angle(im.heading_deg, heading_deg), im.source != "route"))
+
+    @staticmethod
+    def on_demand_relpath(node: int) -> str:
+        return f"{ON_DEMAND_DIR}/{int(node) // 1000:03d}/render-{int(node)}-h000.jpg"
+
+    def cached_render(self, node: int) -> NodeImage | None:
+        rel = self.on_demand_relpath(node)
+        if (self.panos / rel).is_file():
+            return NodeImage(rel, 0.0, "render", "on_demand")
+        return None
+
+    def image_for(self, node: int, heading_deg: float) -> NodeImage | None:
+        """What the follower sees at ``node`` without rendering: stored, cached, or (renderable) planned."""
+        found = self.stored_image(node, heading_deg) or self.cached_render(node)
+        if found is not None:
+            return found
+        if self.can_render:
+            return NodeImage(self.on_demand_relpath(node), 0.0, "render", "on_demand")
+        return None
+
+    def render(self, node: int, lat: float, lon: float) -> Path:
+        """Render ``node`` north-centred (once; later calls read the cache); return the image file."""
+        rel = self.on_demand_relpath(node)
+        target = self.panos / rel
+        if target.is_file():
+            return target
+        if not self.can_render:
+            msg = f"Region {self.root.name!r} has no render provider for on-demand panoramas."
+            raise FileNotFoundError(msg)
+        from PIL import Image
+
+        from pipeline.panoramas.base import PanoRequest
+
+        with self._lock:  # one render at a time per process: the scene is shared and numba is not re-entrant
+            if target.is_file():
+                return target
+            if self._renderer is None:
+                from pipeline.panoramas.render import RenderProvider
+
+                w = int(self.settings.get("width") or 1024)
+                self._renderer = RenderProvider(self.root / "graph", width=w, height=w // 2)
+            t0 = time.perf_counter()
+            res = self._renderer.fetch(PanoRequest(int(node), float(lat), float(lon), 0.0))
+            if res.status != "found" or res.image is None:
+                msg = f"Rendering node {node} failed: {res.reason or res.status}."
+                raise FileNotFoundError(msg)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+            Image.fromarray(res.image).save(tmp, format="JPEG", quality=int(self.settings.get("jpeg_quality") or 90))
+            os.replace(tmp, target)
+            line = json.dumps({"node_id": int(node), "path": rel, "heading_deg": 0.0, "provider": "render",
+                               "license": res.license, "attribution": res.attribution,
+                               "rendered_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}) + "\n"
+            # One short O_APPEND write per line: lines from several processes never interleave.
+            fd = os.open(self.panos / ON_DEMAND_DIR / "index.jsonl", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            try:
+                os.write(fd, line.encode("utf-8"))
+            finally:
+                os.close(fd)
+            log.info("Rendered node %s on demand in %.0f ms -> %s", node, 1000 * (time.perf_counter() - t0), rel)
+        return target
+
+
+_CACHE: dict[tuple, RegionImagery] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def _mtime(p: Path) -> float:
+    try:
+        return p.stat().st_mtime
+    except OSError:
+        return 0.0
+
+
+def region_imagery(data_dir: str | Path, region: str) -> RegionImagery:
+    """Return the region's imagery (indexes read once per process, again when they change)."""
+    panos = Path(data_dir) / region / "panos"
+    key = (str(panos.resolve()), _mtime(panos / "index.parquet"), _mtime(panos / "corridor" / "index.parquet"),
+           _mtime(panos / "summary.json"))
+    with _CACHE_LOCK:
+        hit = _CACHE.get(key)
+        if hit is None:
+            for k in [k for k in _CACHE if k[0] == key[0]]:
+                del _CACHE[k]
+            hit = _CACHE[key] = RegionImagery(data_dir, region)
+        return hit
