@@ -164,34 +164,6 @@ def release_worker(s: Session, worker_id: str) -> int:
     return res.rowcount
 
 
-def submit(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, time_s: float,
-           keystrokes: int | None, paste_events: int | None, signals: dict, sampled: bool,
-           now: dt.datetime | None = None) -> SubmitResult:
-    """Store the answer exactly once; a replay returns ``duplicate``, a lost lease ``lost``."""
-    now = now or utcnow()
-    begin_write(s)
-    try:
-        res = s.execute(sa.update(Assignment).where(
-            Assignment.id == assignment.id, Assignment.worker_id == worker.id, Assignment.status == "leased")
-            .values(status="submitted", submitted_at=now).execution_options(synchronize_session=False))
-        if res.rowcount != 1:
-            s.rollback()
-            return _after_miss(s, assignment.id, worker.id)
-        sid = s.execute(sa.insert(Submission).values(
-            assignment_id=assignment.id, item_id=assignment.item_id, worker_id=worker.id, kind=assignment.kind,
-            platform=worker.platform, source=worker.source, answer=answer,
-            started_at=assignment.served_at or assignment.leased_at, submitted_at=now, time_s=float(time_s),
-            keystrokes=keystrokes, paste_events=paste_events, signals=signals, sampled=sampled,
-            review="pending").returning(Submission.id)).scalar_one()
-        s.execute(sa.update(Worker).where(Worker.id == worker.id)
-                  .values(n_submissions=Worker.n_submissions + 1).execution_options(synchronize_session=False))
-        s.commit()
-        return SubmitResult("stored", sid)
-    except IntegrityError:
-        s.rollback()
-        return _after_miss(s, assignment.id, worker.id)
-
-
 def _dt_param(name: str):
     return sa.bindparam(name, type_=Assignment.__table__.c.leased_at.type)
 
@@ -217,6 +189,42 @@ _EXTEND_HELD = (sa.update(_A).where(_A.c.id == sa.bindparam("p_held"), _A.c.work
                 .values(lease_expires_at=_dt_param("p_expires")))
 
 
+def _submit_params(assignment: Assignment, worker: Worker, *, answer: dict, time_s: float, keystrokes: int | None,
+                   paste_events: int | None, signals: dict, sampled: bool, now: dt.datetime) -> dict:
+    return {"p_aid": assignment.id, "p_item": assignment.item_id, "p_worker": worker.id, "p_kind": assignment.kind,
+            "p_platform": worker.platform, "p_source": worker.source, "p_answer": answer,
+            "p_started": assignment.served_at or assignment.leased_at, "p_now": now, "p_time_s": float(time_s),
+            "p_keystrokes": keystrokes, "p_paste_events": paste_events, "p_signals": signals, "p_sampled": sampled}
+
+
+def _store_answer(conn: sa.Connection, p: dict) -> int | None:
+    """Mark the lease submitted and insert the answer; None when the lease is no longer the worker's."""
+    if conn.execute(_SUBMIT_UPDATE, p).rowcount != 1:
+        return None
+    sid = conn.execute(_SUBMIT_INSERT, p).scalar_one()
+    conn.execute(_COUNT_SUBMISSION, p)
+    return sid
+
+
+def submit(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, time_s: float,
+           keystrokes: int | None, paste_events: int | None, signals: dict, sampled: bool,
+           now: dt.datetime | None = None) -> SubmitResult:
+    """Store the answer exactly once; a replay returns ``duplicate``, a lost lease ``lost``."""
+    p = _submit_params(assignment, worker, answer=answer, time_s=time_s, keystrokes=keystrokes,
+                       paste_events=paste_events, signals=signals, sampled=sampled, now=now or utcnow())
+    begin_write(s)
+    try:
+        sid = _store_answer(s.connection(), p)
+        if sid is None:
+            s.rollback()
+            return _after_miss(s, assignment.id, worker.id)
+        s.commit()
+        return SubmitResult("stored", sid)
+    except IntegrityError:
+        s.rollback()
+        return _after_miss(s, assignment.id, worker.id)
+
+
 def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, time_s: float,
                      keystrokes: int | None, paste_events: int | None, signals: dict, sampled: bool, lease_s: int,
                      external_assignment_id: str | None = None, external_task_id: str | None = None,
@@ -229,24 +237,22 @@ def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answ
     the next assignment's id (None when the answer was not stored or nothing is left).
     """
     now = now or utcnow()
-    p = {"p_aid": assignment.id, "p_item": assignment.item_id, "p_worker": worker.id, "p_kind": assignment.kind,
-         "p_platform": worker.platform, "p_source": worker.source, "p_answer": answer,
-         "p_started": assignment.served_at or assignment.leased_at, "p_now": now, "p_time_s": float(time_s),
-         "p_keystrokes": keystrokes, "p_paste_events": paste_events, "p_signals": signals, "p_sampled": sampled,
-         "p_batch": None, "p_expires": now + dt.timedelta(seconds=lease_s), "p_ext_a": external_assignment_id,
-         "p_ext_t": external_task_id}
+    p = _submit_params(assignment, worker, answer=answer, time_s=time_s, keystrokes=keystrokes,
+                       paste_events=paste_events, signals=signals, sampled=sampled, now=now)
+    p.update(p_batch=None, p_expires=now + dt.timedelta(seconds=lease_s), p_ext_a=external_assignment_id,
+             p_ext_t=external_task_id)
     begin_write(s)
     conn = s.connection()
     try:
-        if conn.execute(_SUBMIT_UPDATE, p).rowcount != 1:
+        sid = _store_answer(conn, p)
+        if sid is None:
             s.rollback()
             return _after_miss(s, assignment.id, worker.id), None
-        stored = SubmitResult("stored", conn.execute(_SUBMIT_INSERT, p).scalar_one())
-        conn.execute(_COUNT_SUBMISSION, p)
+        stored = SubmitResult("stored", sid)
         nxt = conn.execute(_HELD, p).scalar()
-        if nxt is not None:
-            conn.execute(_EXTEND_HELD, {**p, "p_held": nxt})
-        else:
+        if nxt is not None and conn.execute(_EXTEND_HELD, {**p, "p_held": nxt}).rowcount != 1:
+            nxt = None  # (PostgreSQL) given back meanwhile
+        if nxt is None:
             nxt = (conn.execute(_claim_statement(True, False), p).scalar()
                    or conn.execute(_claim_statement(False, False), p).scalar())
         s.commit()
@@ -296,30 +302,42 @@ def items_remaining(s: Session, worker_id: str, kind: str, now: dt.datetime | No
     this process, unless a batch was published or switched on or off meanwhile. The
     worker's own part is always counted afresh, so their own answers show at once.
     """
-    now = now or utcnow()
-    mine = sa.select(Assignment.item_id).where(Assignment.worker_id == worker_id).scalar_subquery()
-    available = (sa.select(sa.func.count(sa.distinct(Assignment.item_id))).join(Batch, Batch.id == Assignment.batch_id)
-                 .where(Assignment.kind == kind, _available(now), Batch.active.is_(True)))
+    p = {"p_kind": kind, "p_worker": worker_id, "p_now": now or utcnow()}
+    stmts = _remaining_statements()
     if max_age_s <= 0:
-        return s.scalar(available.where(Assignment.item_id.not_in(mine))) or 0
-    version = tuple(s.execute(sa.select(sa.func.count(), sa.func.max(Batch.id),
-                                        sa.func.count(sa.case((Batch.active.is_(True), 1))))).one())
+        return s.scalar(stmts["exact"], p) or 0
+    version = tuple(s.execute(stmts["batches"]).one())
     cache = _available_counts.setdefault(s.get_bind(), {})
     hit = cache.get(kind)
     t = time.monotonic()
     if hit is not None and hit[0] == version and t - hit[1] <= max_age_s:
         total = hit[2]
     else:
-        total = s.scalar(available) or 0
+        total = s.scalar(stmts["available"], p) or 0
         cache[kind] = (version, t, total)
+    return max(0, total - (s.scalar(stmts["own"], p) or 0))
+
+
+@functools.lru_cache(maxsize=None)
+def _remaining_statements() -> dict:
+    """Build the counts of ``items_remaining`` once (bound parameters ``p_*``)."""
+    now = _dt_param("p_now")
+
+    def open_or_lapsed(a):
+        return sa.or_(a.status == "open", sa.and_(a.status == "leased", a.lease_expires_at < now))
+
+    available = (sa.select(sa.func.count(sa.distinct(Assignment.item_id))).join(Batch, Batch.id == Assignment.batch_id)
+                 .where(Assignment.kind == sa.bindparam("p_kind"), open_or_lapsed(Assignment), Batch.active.is_(True)))
+    mine = sa.select(Assignment.item_id).where(Assignment.worker_id == sa.bindparam("p_worker")).scalar_subquery()
     # Walk from the worker's own rows (an index on worker_id), not from the pool.
-    own = sa.select(Assignment.item_id).where(Assignment.worker_id == worker_id).distinct().subquery()
+    own = sa.select(Assignment.item_id).where(Assignment.worker_id == sa.bindparam("p_worker")).distinct().subquery()
     slot = sa.orm.aliased(Assignment)
     open_slot = (sa.select(slot.id).join(Batch, Batch.id == slot.batch_id)
-                 .where(slot.item_id == own.c.item_id, slot.kind == kind, Batch.active.is_(True),
-                        sa.or_(slot.status == "open", sa.and_(slot.status == "leased", slot.lease_expires_at < now))))
-    done = s.scalar(sa.select(sa.func.count()).select_from(own).where(open_slot.exists())) or 0
-    return max(0, total - done)
+                 .where(slot.item_id == own.c.item_id, slot.kind == sa.bindparam("p_kind"), Batch.active.is_(True),
+                        open_or_lapsed(slot)))
+    batches = sa.select(sa.func.count(), sa.func.max(Batch.id), sa.func.count(sa.case((Batch.active.is_(True), 1))))
+    return {"exact": available.where(Assignment.item_id.not_in(mine)), "available": available,
+            "own": sa.select(sa.func.count()).select_from(own).where(open_slot.exists()), "batches": batches}
 
 
 # Engine -> {kind: (batches version, monotonic time, items with an available slot)}.

@@ -13,6 +13,7 @@ import fcntl
 import logging
 import os
 import threading
+import weakref
 from pathlib import Path
 from typing import Iterator
 
@@ -24,6 +25,8 @@ from sqlalchemy.orm import Session, sessionmaker
 log = logging.getLogger(__name__)
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+# Engine -> its SQLite write gate (None for an in-memory database).
+_GATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _PG_LOCK_KEY = 7_342_001  # arbitrary, constant: the advisory lock for migrations
 
 
@@ -57,24 +60,30 @@ def make_engine(url: str, *, busy_timeout_ms: int = 10_000) -> Engine:
             # transaction opened by ``begin_write`` takes the write lock up front
             # (IMMEDIATE), so it waits on the busy timeout; a deferred reader that
             # later wrote could instead fail at once with "database is locked".
+            # (Straight to pysqlite: these run on every request.)
             if conn.get_execution_options().get("t2n_write"):
-                if gate is not None:
-                    gate.acquire()
-                    try:
-                        conn.exec_driver_sql("BEGIN IMMEDIATE")
-                    except BaseException:
-                        gate.release()
-                        raise
-                    conn.info["t2n_gate"] = gate
-                else:
-                    conn.exec_driver_sql("BEGIN IMMEDIATE")
+                conn.info["t2n_gate"] = _begin_immediate(conn.connection.driver_connection, gate)
             else:
-                conn.exec_driver_sql("BEGIN")
+                conn.connection.driver_connection.execute("BEGIN")
 
+        _GATES[engine] = gate
         return engine
     # READ COMMITTED (PostgreSQL's own default, pinned here): every statement reads
     # afresh, which the conditional UPDATEs in allocation.py and begin_write rely on.
     return sa.create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10, isolation_level="READ COMMITTED")
+
+
+def _begin_immediate(dbapi_conn, gate: _WriteGate | None) -> _WriteGate | None:
+    """Take the write gate (when there is one), then SQLite's write lock; return the gate held."""
+    if gate is not None:
+        gate.acquire()
+    try:
+        dbapi_conn.execute("BEGIN IMMEDIATE")
+    except BaseException:
+        if gate is not None:
+            gate.release()
+        raise
+    return gate
 
 
 class _WriteGate:
@@ -152,7 +161,23 @@ def begin_write(s: Session) -> Session:
     ending it would cost a COMMIT, a new pool checkout and its ping for nothing.
     Objects already loaded stay usable (``expire_on_commit=False``).
     """
-    if s.in_transaction() and s.get_bind().dialect.name != "sqlite" and not (s.new or s.dirty or s.deleted):
+    bind = s.get_bind()
+    if s.in_transaction() and not (s.new or s.dirty or s.deleted or s.info.get("t2n_writing")):
+        if bind.dialect.name != "sqlite":
+            if s.connection().get_execution_options().get("isolation_level") != "AUTOCOMMIT":  # see ``reading``
+                s.info["t2n_writing"] = True
+                return s
+            s.commit()  # leave the autocommit connection: the write gets a transaction of its own
+            s.connection()
+            s.info["t2n_writing"] = True
+            return s
+        # SQLite: end the read (a deferred BEGIN) and take the write lock on the same
+        # connection, as ``s.commit()`` and a new checkout would, at a fraction of the cost.
+        dbapi_conn = s.connection().connection.driver_connection
+        dbapi_conn.execute("COMMIT")
+        gate = _begin_immediate(dbapi_conn, _GATES.get(bind))
+        if gate is not None:
+            s.info["t2n_gate"] = gate  # released by _release_gate when this transaction ends
         s.info["t2n_writing"] = True
         return s
     s.commit()
@@ -162,6 +187,18 @@ def begin_write(s: Session) -> Session:
     if gate is not None:
         s.info["t2n_gate"] = gate  # released by _release_gate when this transaction ends
     return s
+
+
+def reading(s: Session) -> sa.Connection:
+    """Return the session's connection for a request that, as a rule, only reads.
+
+    On PostgreSQL it runs in autocommit: under READ COMMITTED a transaction adds
+    nothing to a request's reads but the round trips of its BEGIN and COMMIT.
+    ``begin_write`` still writes in a transaction of its own.
+    """
+    if s.get_bind().dialect.name == "postgresql" and not s.in_transaction():
+        return s.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
+    return s.connection()
 
 
 def close_session(exc=None) -> None:

@@ -93,7 +93,12 @@ def image(region: str, relpath: str):
     # would otherwise leave the file handle to the garbage collector. Views are small.
     # The headers are what send_file(max_age=MAX_AGE_S, conditional=True) sets, written
     # directly (a quarter of the request's time went to building them).
-    with open(target, "rb") as fh:
+    # ``target`` is fully resolved, so a link in its place now was put there since: refuse it.
+    try:
+        fd = os.open(target, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError:
+        abort(404, description="There is no such image.")
+    with open(fd, "rb") as fh:
         st = os.fstat(fh.fileno())
         body = fh.read()
     rv = current_app.response_class(body, mimetype=IMAGE_TYPES[target.suffix.lower()])

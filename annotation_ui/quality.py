@@ -54,9 +54,24 @@ def clean(text: str | None) -> str:
     return text.replace("\r\n", "\n").replace("\r", "\n").replace("\t", " ").strip()
 
 
-def street_name_patterns(names: Iterable[str]) -> list[tuple[str, re.Pattern]]:
+class StreetNamePatterns(list):
+    """The ``(name, pattern)`` pairs, and ``any``: one pattern that matches where any of them does.
+
+    A region has hundreds of street names and most texts hold none, so
+    ``street_names_in`` asks ``any`` first (one search instead of one per name).
+    """
+
+    def __init__(self, pairs: Iterable[tuple[str, re.Pattern]], any_pattern: re.Pattern | None):
+        super().__init__(pairs)
+        self.any = any_pattern
+
+
+_BEFORE, _AFTER = r"(?<![^\W_])(?:", r")\.?(?![^\W_])"
+
+
+def street_name_patterns(names: Iterable[str]) -> StreetNamePatterns:
     """Compile a whole-word, case-insensitive pattern per street name (plus its abbreviation)."""
-    pats = []
+    pats, alts = [], []
     for name in names:
         name = name.strip()
         if len(name) < 4:
@@ -66,11 +81,18 @@ def street_name_patterns(names: Iterable[str]) -> list[tuple[str, re.Pattern]]:
         if len(parts) > 1 and parts[-1].casefold() in _ABBREV:
             variants.add(" ".join(parts[:-1] + [_ABBREV[parts[-1].casefold()]]))
         alt = "|".join(re.escape(v).replace(r"\ ", r"\s+") for v in sorted(variants, key=len, reverse=True))
-        pats.append((name, re.compile(rf"(?<![^\W_])(?:{alt})\.?(?![^\W_])", re.IGNORECASE)))
-    return pats
+        pats.append((name, re.compile(_BEFORE + alt + _AFTER, re.IGNORECASE)))
+        alts.append(f"(?:{alt})")
+    # The same boundaries around every name's alternatives: the regex engine tries each
+    # alternative at each position, so this matches exactly where some name's pattern does.
+    any_pattern = re.compile(_BEFORE + "|".join(alts) + _AFTER, re.IGNORECASE) if alts else None
+    return StreetNamePatterns(pats, any_pattern)
 
 
 def street_names_in(text: str, patterns: Sequence[tuple[str, re.Pattern]]) -> list[str]:
+    any_pattern = getattr(patterns, "any", None)
+    if any_pattern is not None and not any_pattern.search(text or ""):
+        return []
     return [name for name, pat in patterns if pat.search(text or "")]
 
 

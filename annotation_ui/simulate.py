@@ -1261,6 +1261,7 @@ def _crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int
 
     os.environ.setdefault("REGION", region)
     logging.getLogger("werkzeug").setLevel(logging.WARNING)  # one line per request is noise here
+    logging.getLogger("alembic").setLevel(logging.WARNING)  # its plugin and context lines too
     app = create_app()
     with app.app_context():
         s = app.extensions["t2n_db"]["sessionmaker"]()

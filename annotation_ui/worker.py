@@ -116,8 +116,9 @@ def _load_worker():
     if data is None:
         abort(403, description="This link has expired or is not valid. Please open the task again from your "
                                "invitation or from the crowd platform.")
-    conn = db.session().connection()
-    aid = (request.view_args or {}).get("aid") if request.endpoint == "worker.task" else None
+    task_page = request.endpoint == "worker.task"
+    conn = db.reading(db.session()) if task_page and request.method == "GET" else db.session().connection()
+    aid = (request.view_args or {}).get("aid") if task_page else None
     if isinstance(aid, str) and len(aid) <= 32:
         # The task page and its post: the worker and the task in one round trip.
         row = conn.execute(_WORKER_AND_TASK, {"wid": data["w"], "aid": aid}).mappings().first()

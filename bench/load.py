@@ -2,24 +2,30 @@
 
 Usage::
 
-    .venv/bin/python bench/load.py [--db sqlite|postgres|both] [--saturation-s 20] [--crowd-s 60]
-                                   [--crowd-workers 200] [--gunicorn-workers 4] [--json out.json]
+    .venv/bin/python bench/load.py [--db sqlite|postgres|both] [--saturation-s 20] [--rounds 2] [--crowd-s 60]
+                                   [--crowd-workers 200] [--gunicorn-workers 4] [--worker-class sync|gthread]
+                                   [--json out.json]
 
 Two measurements, each a bounded loop that stops by itself, all traffic on 127.0.0.1:
 
 1. **Saturation throughput.** Closed-loop clients with no think time, each a
-   signed-in, qualified simulated worker doing ranking tasks: ask for the next
-   task, load the task page, post the answer (the app's redirect chain is
-   ``POST answer -> 303 next -> 303 task page``). Reported as task-page-plus-submit
-   pairs per second. Beside it, in the same run and with the same client, the
-   *anchor* (``bench/_anchor_app.py``: bare Flask + SQLite-WAL, render a page,
-   insert one row) under the same gunicorn settings. Every 25th answer is posted
-   twice (a double click) to check that replays store nothing under load.
+   signed-in, qualified simulated worker doing ranking tasks: load the task page,
+   post the answer. The answer's 303 leads straight to the next pair's task page
+   (the app leases it in the answer's transaction), so a pair is two requests, as
+   for the anchor. Reported as task-page-plus-submit pairs per second. Beside it,
+   with the same client and the same gunicorn settings, the *anchor*
+   (``bench/_anchor_app.py``: bare Flask + SQLite-WAL, render a page, insert one
+   row); the two alternate in ``--rounds`` slices so that other load on the
+   machine falls on both alike. Every 25th answer is posted twice (a double
+   click) to check that replays store nothing under load.
 2. **Crowd-like load.** ``--crowd-workers`` workers pacing like people: rankers
    answer every 2-5 s; describers step along a route every 1-3 s (fetching the
    panorama and the four views of each step, as the page does, with a browser
    cache per worker), then submit the route. Latency of every request is logged;
-   the goal is p95 < 200 ms.
+   the goal is p95 < 200 ms. A worker whose next pause would end after the window
+   stops there (as a person leaving); it does not rush the rest of its task.
+   Each client process also reports its own lag (how late a 10 ms sleep wakes up),
+   the part of every latency that is the client's, not the server's.
 
 After each phase the submissions are counted in the database: every answer the
 app acknowledged must be there exactly once (``lost`` and ``duplicated`` must be 0).
@@ -187,7 +193,7 @@ class Server:
     """A gunicorn process group on 127.0.0.1 that this script started (and stops)."""
 
     def __init__(self, app_spec: str, env: dict, *, workers: int, health: str, log_path: Path,
-                 worker_class: str = "gthread", threads: int = 4):
+                 worker_class: str = "sync", threads: int = 2):
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         self.log = open(log_path, "w")
@@ -312,6 +318,10 @@ def _anchor_clients(args) -> dict:
     return out
 
 
+class _WindowClosed(Exception):
+    """Raised in a paced worker's pause that would end after the measuring window."""
+
+
 def _app_clients(args) -> dict:
     """Closed-loop (saturation) or paced (crowd) simulated workers; returns counts and latencies."""
     base_url, idents, t_start, t_end, warm_s, mode, graph_dir, seed = args
@@ -333,7 +343,13 @@ def _app_clients(args) -> dict:
         if mode == "crowd":
             def think(what):
                 lo, hi = (2.0, 5.0) if what == "rank" else (1.0, 3.0)
-                time.sleep(min(rng.uniform(lo, hi), max(0.0, t_end - time.time())))
+                pause = rng.uniform(lo, hi)
+                if time.time() + pause > t_end:
+                    # The window closes during this pause: the person leaves here. (Cutting the
+                    # pause short instead sent every worker's remaining requests at once.)
+                    time.sleep(max(0.0, t_end - time.time()))
+                    raise _WindowClosed
+                time.sleep(pause)
         else:
             think = None
         w = SimWorker(base_url, worker_id, seed=seed, graph_dir=graph_dir, record=record, think=think,
@@ -346,6 +362,8 @@ def _app_clients(args) -> dict:
         while time.time() < t_end:
             try:
                 res = w.take_task(kind, double_submit=(mode == "saturation" and n % 25 == 24))
+            except _WindowClosed:
+                break  # mid-task: nothing was acknowledged, so nothing is counted
             except CrowdHTTPError as e:
                 with lock:
                     out["errors"] += 1
@@ -519,69 +537,84 @@ def server_opts(args) -> dict:
 
 
 def saturation(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) -> dict:
+    """Closed-loop rate of the app beside the anchor's, in alternating slices (``--rounds``).
+
+    Both servers stay up; each round runs the anchor, then the app, for
+    ``saturation_s / rounds`` seconds each (the first ``warm_s`` of a slice not
+    counted), so a change in the machine's other load falls on both alike.
+    """
     inst = tmp / f"inst-{label}"
     prepare_db(data_dir, db_url, inst, workers_per_item=args.workers_per_item)
     graph_dir = data_dir / "bench" / "graph"
-    res: dict = {"database": label}
+    res: dict = {"database": label, "rounds": []}
     n_clients = args.client_procs * args.client_threads
     anchor_db = tmp / f"anchor-{label}.db"
     from bench._anchor_app import init_db
 
     init_db(str(anchor_db))
+    slice_s = args.saturation_s / args.rounds
+    window = (slice_s - args.warm_s) * args.rounds
     app = Server("annotation_ui:create_app()", app_env(data_dir, db_url, inst), workers=args.gunicorn_workers,
                  health="/api/health", log_path=tmp / f"app-{label}.log", **server_opts(args))
+    anchor = None
     try:
         idents = sign_in(app.base_url, n_clients, prefix="sim-sat-", graph_dir=graph_dir, seed=args.seed)
         before = count_db(db_url)
         anchor = Server("bench._anchor_app:app", {"ANCHOR_DB": str(anchor_db)}, workers=args.gunicorn_workers,
                         health="/health", log_path=tmp / f"anchor-{label}.log", **server_opts(args))
-        try:
+        a_runs, r_runs, anchor_cpu, app_cpu, pg_cpu = [], [], 0.0, 0.0, 0.0
+        for k in range(args.rounds):
             t0 = time.time() + 1.0
-            names = [f"anchor-{i:03d}" for i in range(n_clients)]
+            names = [f"anchor-r{k}-{i:03d}" for i in range(n_clients)]
             cpu0 = anchor.cpu_s()
-            a = _run_pool(_anchor_clients, [(anchor.base_url, ch, t0, t0 + args.saturation_s, args.warm_s)
-                                            for ch in _split(names, args.client_procs)], ctx)
-            anchor_cpu = anchor.cpu_s() - cpu0
-        finally:
-            anchor.stop()
-        import sqlite3
-
-        conn = sqlite3.connect(anchor_db)
-        anchor_rows = conn.execute("SELECT COUNT(*) FROM submissions").fetchone()[0]
-        conn.close()
-        window = args.saturation_s - args.warm_s
-        res["anchor"] = {"pairs_per_s": round(a["pairs_in_window"] / window, 1), "pairs": a["pairs"],
-                         "errors": a["errors"], "rows": anchor_rows, "lost": a["pairs"] - anchor_rows,
-                         "server_cpu_ms_per_pair": round(1000 * anchor_cpu / max(1, a["pairs"]), 2),
-                         "client_cpu_ms_per_pair": round(1000 * a["client_cpu_s"] / max(1, a["pairs"]), 2),
-                         "latency": _percentiles(a["lat"].get("pair", []))}
-        print(f"  anchor: {res['anchor']['pairs_per_s']:,} pairs/s ({a['pairs']:,} pairs, rows {anchor_rows:,}, "
-              f"errors {a['errors']})", flush=True)
-        t0 = time.time() + 1.0
-        chunks = [(app.base_url, [(w, t, "rank") for w, t in ch], t0, t0 + args.saturation_s, args.warm_s,
-                   "saturation", str(graph_dir), args.seed) for ch in _split(idents, args.client_procs)]
-        cpu0, pg0 = app.cpu_s(), postgres_cpu_s()
-        r = _run_pool(_app_clients, chunks, ctx)
-        app_cpu, pg_cpu = app.cpu_s() - cpu0, postgres_cpu_s() - pg0
+            a_runs.append(_run_pool(_anchor_clients, [(anchor.base_url, ch, t0, t0 + slice_s, args.warm_s)
+                                                      for ch in _split(names, args.client_procs)], ctx))
+            anchor_cpu += anchor.cpu_s() - cpu0
+            t0 = time.time() + 1.0
+            chunks = [(app.base_url, [(w, t, "rank") for w, t in ch], t0, t0 + slice_s, args.warm_s,
+                       "saturation", str(graph_dir), args.seed) for ch in _split(idents, args.client_procs)]
+            cpu0, pg0 = app.cpu_s(), postgres_cpu_s()
+            r_runs.append(_run_pool(_app_clients, chunks, ctx))
+            app_cpu, pg_cpu = app_cpu + app.cpu_s() - cpu0, pg_cpu + postgres_cpu_s() - pg0
+            counted = slice_s - args.warm_s
+            a_rate, r_rate = a_runs[-1]["pairs_in_window"] / counted, r_runs[-1]["pairs_in_window"] / counted
+            res["rounds"].append({"anchor_pairs_per_s": round(a_rate, 1), "app_pairs_per_s": round(r_rate, 1),
+                                  "ratio": round(r_rate / a_rate, 3) if a_rate else None, "load_average": _loadavg()})
+        a, r = _merge(a_runs), _merge(r_runs)
         after = count_db(db_url)
-        rate = r["pairs_in_window"] / window
-        res["app"] = {"pairs_per_s": round(rate, 1), "pairs": r["pairs"], "errors": r["errors"],
-                      "error_msgs": r["error_msgs"][:3], "replays": r["replays"], "replay_bad": r["replay_bad"],
-                      "lost_leases": r["lost"], "latency": {k: _percentiles(v) for k, v in sorted(r["lat"].items())},
-                      "server_cpu_ms_per_pair": round(1000 * app_cpu / max(1, r["pairs"]), 2),
-                      # All local postgres processes (other databases on the cluster included).
-                      "postgres_cpu_ms_per_pair": (round(1000 * pg_cpu / max(1, r["pairs"]), 2)
-                                                   if db_url.startswith("postgresql") else None),
-                      "client_cpu_ms_per_pair": round(1000 * r["client_cpu_s"] / max(1, r["pairs"]), 2),
-                      "db": check_counts(before, after, r["stored"])}
-        res["ratio_to_anchor"] = round(rate / res["anchor"]["pairs_per_s"], 3) if res["anchor"]["pairs_per_s"] else None
-        res["load_average"] = _loadavg()
-        print(f"  app:    {res['app']['pairs_per_s']:,} pairs/s ({r['pairs']:,} pairs, errors {r['errors']}, "
-              f"app CPU {res['app']['server_cpu_ms_per_pair']} ms/pair, postgres CPU "
-              f"{res['app']['postgres_cpu_ms_per_pair']} ms/pair, "
-              f"{res['ratio_to_anchor']:.0%} of the anchor); db {res['app']['db']}", flush=True)
     finally:
+        if anchor is not None:
+            anchor.stop()
         app.stop()
+    import sqlite3
+
+    conn = sqlite3.connect(anchor_db)
+    anchor_rows = conn.execute("SELECT COUNT(*) FROM submissions").fetchone()[0]
+    conn.close()
+    res["anchor"] = {"pairs_per_s": round(a["pairs_in_window"] / window, 1), "pairs": a["pairs"],
+                     "errors": a["errors"], "rows": anchor_rows, "lost": a["pairs"] - anchor_rows,
+                     "server_cpu_ms_per_pair": round(1000 * anchor_cpu / max(1, a["pairs"]), 2),
+                     "client_cpu_ms_per_pair": round(1000 * a["client_cpu_s"] / max(1, a["pairs"]), 2),
+                     "latency": _percentiles(a["lat"].get("pair", []))}
+    print(f"  anchor: {res['anchor']['pairs_per_s']:,} pairs/s ({a['pairs']:,} pairs, rows {anchor_rows:,}, "
+          f"errors {a['errors']})", flush=True)
+    rate = r["pairs_in_window"] / window
+    res["app"] = {"pairs_per_s": round(rate, 1), "pairs": r["pairs"], "errors": r["errors"],
+                  "error_msgs": r["error_msgs"][:3], "replays": r["replays"], "replay_bad": r["replay_bad"],
+                  "lost_leases": r["lost"], "latency": {k: _percentiles(v) for k, v in sorted(r["lat"].items())},
+                  "server_cpu_ms_per_pair": round(1000 * app_cpu / max(1, r["pairs"]), 2),
+                  # All local postgres processes (other databases on the cluster included).
+                  "postgres_cpu_ms_per_pair": (round(1000 * pg_cpu / max(1, r["pairs"]), 2)
+                                               if db_url.startswith("postgresql") else None),
+                  "client_cpu_ms_per_pair": round(1000 * r["client_cpu_s"] / max(1, r["pairs"]), 2),
+                  "db": check_counts(before, after, r["stored"])}
+    res["ratio_to_anchor"] = round(rate / res["anchor"]["pairs_per_s"], 3) if res["anchor"]["pairs_per_s"] else None
+    res["load_average"] = _loadavg()
+    per_round = ", ".join(f"{x['ratio']:.0%}" for x in res["rounds"] if x["ratio"] is not None)
+    print(f"  app:    {res['app']['pairs_per_s']:,} pairs/s ({r['pairs']:,} pairs, errors {r['errors']}, "
+          f"app CPU {res['app']['server_cpu_ms_per_pair']} ms/pair, postgres CPU "
+          f"{res['app']['postgres_cpu_ms_per_pair']} ms/pair, "
+          f"{res['ratio_to_anchor']:.0%} of the anchor; by round {per_round}); db {res['app']['db']}", flush=True)
     return res
 
 
@@ -641,25 +674,31 @@ def pg_available(url: str) -> str | None:
 
 
 def markdown(results: dict) -> str:
-    lines = ["| database | anchor pairs/s | app pairs/s | app / anchor | anchor server CPU ms/pair | app server CPU ms/pair "
-             "| app request p95 ms | lost | duplicated | double-click replays (wrong answers) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| database | anchor pairs/s | app pairs/s | app / anchor (by round) | anchor server CPU ms/pair "
+             "| app server CPU ms/pair | client CPU ms/pair (anchor, app) | app request p95 ms | lost | duplicated "
+             "| double-click replays (wrong answers) | load average |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for s in results.get("saturation", []):
         lat = s["app"]["latency"]
         p95 = max((v.get("p95_ms", 0) for k, v in lat.items() if k in ("rank_page", "rank_submit", "next")), default=0)
+        rounds = ", ".join(f"{r['ratio']:.0%}" for r in s.get("rounds", []) if r.get("ratio") is not None)
         lines.append(f"| {s['database']} | {s['anchor']['pairs_per_s']:,} | {s['app']['pairs_per_s']:,} | "
-                     f"{s['ratio_to_anchor']:.0%} | {s['anchor']['server_cpu_ms_per_pair']} | "
-                     f"{s['app']['server_cpu_ms_per_pair']} | {p95} | {s['app']['db']['lost']} | "
-                     f"{s['app']['db']['duplicated']} | {s['app']['replay_bad']} of {s['app']['replays']} |")
+                     f"{s['ratio_to_anchor']:.0%} ({rounds}) | {s['anchor']['server_cpu_ms_per_pair']} | "
+                     f"{s['app']['server_cpu_ms_per_pair']} | {s['anchor']['client_cpu_ms_per_pair']}, "
+                     f"{s['app']['client_cpu_ms_per_pair']} | {p95} | {s['app']['db']['lost']} | "
+                     f"{s['app']['db']['duplicated']} | {s['app']['replay_bad']} of {s['app']['replays']} | "
+                     f"{s.get('load_average')} |")
     lines += ["", "| database | workers | requests/s | p50 ms | p95 ms | p99 ms | pages+posts p95 ms | rank stored "
-              "| routes stored | lost | duplicated | errors | server cores busy | client cores busy |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "| routes stored | lost | duplicated | errors | server cores busy | client cores busy | client lag p95 ms "
+              "| load average |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for c in results.get("crowd", []):
         la = c["latency_all"]
         lines.append(f"| {c['database']} | {c['workers']} | {c['requests_per_s']} | {la.get('p50_ms')} | {la.get('p95_ms')} | "
                      f"{la.get('p99_ms')} | {c['latency_pages_and_posts'].get('p95_ms')} | {c['stored_rank']:,} | "
                      f"{c['stored_describe']:,} | {c['db']['lost']} | {c['db']['duplicated']} | {c['errors']} | "
-                     f"{c.get('server_cores_busy', '')} | {c.get('client_cores_busy', '')} |")
+                     f"{c.get('server_cores_busy', '')} | {c.get('client_cores_busy', '')} | "
+                     f"{(c.get('client_lag') or {}).get('p95_ms')} | {c.get('load_average')} |")
     return "\n".join(lines)
 
 
@@ -673,11 +712,13 @@ def main(argv: list[str] | None = None) -> int:
                         "may be lost on an OS crash); 'both' runs each")
     p.add_argument("--phase", choices=["saturation", "crowd", "both"], default="both")
     p.add_argument("--gunicorn-workers", type=int, default=4)
-    p.add_argument("--worker-class", choices=["gthread", "sync"], default="gthread",
+    p.add_argument("--worker-class", choices=["sync", "gthread"], default="sync",
                    help="gunicorn worker class, for the app and the anchor alike (gthread keeps connections alive)")
-    p.add_argument("--threads", type=int, default=4, help="threads per gunicorn worker (gthread)")
+    p.add_argument("--threads", type=int, default=2, help="threads per gunicorn worker (gthread)")
     p.add_argument("--saturation-s", type=float, default=20.0)
-    p.add_argument("--warm-s", type=float, default=3.0, help="first seconds of the saturation run not counted")
+    p.add_argument("--warm-s", type=float, default=2.0, help="first seconds of each saturation slice not counted")
+    p.add_argument("--rounds", type=int, default=2,
+                   help="saturation alternates anchor and app this many times (saturation-s is split among them)")
     p.add_argument("--client-procs", type=int, default=2)
     p.add_argument("--client-threads", type=int, default=8)
     p.add_argument("--crowd-s", type=float, default=60.0)

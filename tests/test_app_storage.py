@@ -202,6 +202,61 @@ def test_concurrent_submits_store_exactly_one(sapp):
     assert count(sapp, Submission) == 1
 
 
+def test_a_write_after_reading_is_one_transaction(sapp):
+    """begin_write after a read (SQLite: upgraded in place; PostgreSQL: after an autocommit read) is atomic."""
+    with sapp.app_context():
+        s = db.session()
+        _worker(s, "reader")
+        for first in (lambda: db.reading(s), lambda: s.connection()):
+            first().execute(sa.select(Worker.id)).all()
+            db.begin_write(s)
+            s.execute(sa.update(Worker).where(Worker.id == "selfhosted:reader").values(n_submissions=7))
+            s.execute(sa.update(Worker).where(Worker.id == "selfhosted:reader").values(blocked=True))
+            s.rollback()  # both updates go, together
+            assert s.execute(sa.select(Worker.n_submissions, Worker.blocked)
+                             .where(Worker.id == "selfhosted:reader")).one() == (0, False)
+            s.rollback()
+
+
+def test_parallel_ranking_answers_each_store_once_and_lease_distinct_pairs(sapp):
+    """Answer and next claim share a transaction: racing workers never get one pair twice."""
+    workers = []
+    for i in range(3):
+        c = sapp.test_client()
+        base = arrive(c, f"racer{i}")
+        qualify_directly(sapp, f"racer{i}")
+        workers.append((c, *claim(c, base, "rank")))
+    start, nexts, errors = threading.Barrier(len(workers)), [], []
+
+    def answer(c, path, html):
+        try:
+            start.wait()
+            for _ in range(2):  # 3 workers x (2 answers + 1 held) = 9 of the 12 ranking slots
+                r = c.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "left"})
+                assert r.status_code == 303 and "/task/" in r.headers["Location"], r.status_code
+                path = r.headers["Location"]
+                nexts.append(path.rsplit("/", 1)[-1])
+                html = c.get(path).get_data(as_text=True)
+        except Exception as e:  # reported below, in the main thread
+            errors.append(e)
+
+    threads = [threading.Thread(target=answer, args=w) for w in workers]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert len(nexts) == len(set(nexts)) == 6
+    with sapp.app_context():
+        s = db.session()
+        assert s.scalar(sa.select(sa.func.count()).select_from(Submission)) == 6
+        held = s.execute(sa.select(Assignment.worker_id, Assignment.item_id).where(Assignment.status == "leased")).all()
+        assert len(held) == 3 and len({w for w, _ in held}) == 3
+        pairs = s.execute(sa.select(Assignment.worker_id, Assignment.item_id)
+                          .where(Assignment.worker_id.is_not(None))).all()
+        assert len(pairs) == len(set(pairs))  # nobody got one item twice
+
+
 def test_export_writes_both_files_in_the_documented_format(sapp, tmp_path):
     client = sapp.test_client()
     base = arrive(client, "exp")

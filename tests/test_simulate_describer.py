@@ -277,6 +277,7 @@ def test_load_bench_region_imports_and_anchor_stores_once(tmp_path, monkeypatch)
     """bench/load.py's generated region stays importable, and the anchor app dedupes a replayed submit."""
     import importlib
     import sqlite3
+    import threading
 
     from _paths import ROOT
     from annotation_ui import create_app
@@ -296,13 +297,13 @@ def test_load_bench_region_imports_and_anchor_stores_once(tmp_path, monkeypatch)
     db = tmp_path / "anchor.db"
     anchor.init_db(str(db))
     monkeypatch.setenv("ANCHOR_DB", str(db))
-    monkeypatch.setattr(anchor, "_conn", None)
+    monkeypatch.setattr(anchor, "_local", threading.local())  # a fresh connection per thread
     c = anchor.app.test_client()
     assert c.get("/task/3?worker=w").status_code == 200
     for _ in range(2):  # a double click
         r = c.post("/submit", data={"n": "3", "worker": "w", "key": "w-3", "choice": "left"})
         assert r.status_code == 303 and r.headers["Location"].endswith("/task/4")
-    anchor._conn.close()
+    anchor._local.conn.close()
     conn = sqlite3.connect(db)
     assert conn.execute("SELECT COUNT(*) FROM submissions").fetchone()[0] == 1
     conn.close()
