@@ -86,11 +86,14 @@ def claim(s: Session, worker_id: str, kind: str, *, lease_s: int, batch_id: int 
 @functools.lru_cache(maxsize=None)
 def _claim_statement(open_slots: bool, with_batch: bool):
     """Build the claim UPDATE once (bound parameters ``p_*``); building SQL costs more than running it."""
-    a2 = sa.orm.aliased(Assignment)
+    a2, mine = sa.orm.aliased(Assignment), sa.orm.aliased(Assignment)
     now = sa.bindparam("p_now", type_=Assignment.__table__.c.leased_at.type)
-    mine = sa.select(Assignment.item_id).where(Assignment.worker_id == sa.bindparam("p_worker")).scalar_subquery()
+    # NOT EXISTS, one probe of UNIQUE (item_id, worker_id) per candidate slot; NOT IN
+    # (the worker's items) would list them all on every claim, ever slower for a busy worker.
+    done_before = sa.select(mine.id).where(mine.item_id == a2.item_id,
+                                           mine.worker_id == sa.bindparam("p_worker")).exists()
     q = (sa.select(a2.id).join(Batch, Batch.id == a2.batch_id)
-         .where(a2.kind == sa.bindparam("p_kind"), Batch.active.is_(True), a2.item_id.not_in(mine)))
+         .where(a2.kind == sa.bindparam("p_kind"), Batch.active.is_(True), ~done_before))
     if with_batch:
         q = q.where(a2.batch_id == sa.bindparam("p_batch"))
     if open_slots:
