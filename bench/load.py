@@ -324,7 +324,7 @@ class _WindowClosed(Exception):
 
 def _app_clients(args) -> dict:
     """Closed-loop (saturation) or paced (crowd) simulated workers; returns counts and latencies."""
-    base_url, idents, t_start, t_end, warm_s, mode, graph_dir, seed = args
+    base_url, idents, t_start, t_end, warm_s, mode, graph_dir, seed, rush = args
     from annotation_ui.simulate import CrowdHTTPError, SimWorker
 
     out = {"pairs": 0, "pairs_in_window": 0, "stored": {"rank": [], "describe": []}, "lat": {}, "errors": 0,
@@ -344,6 +344,9 @@ def _app_clients(args) -> dict:
             def think(what):
                 lo, hi = (2.0, 5.0) if what == "rank" else (1.0, 3.0)
                 pause = rng.uniform(lo, hi)
+                if rush:  # the old ending: cut the pause short and finish the task at once
+                    time.sleep(min(pause, max(0.0, t_end - time.time())))
+                    return
                 if time.time() + pause > t_end:
                     # The window closes during this pause: the person leaves here. (Cutting the
                     # pause short instead sent every worker's remaining requests at once.)
@@ -572,7 +575,7 @@ def saturation(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) ->
             anchor_cpu += anchor.cpu_s() - cpu0
             t0 = time.time() + 1.0
             chunks = [(app.base_url, [(w, t, "rank") for w, t in ch], t0, t0 + slice_s, args.warm_s,
-                       "saturation", str(graph_dir), args.seed) for ch in _split(idents, args.client_procs)]
+                       "saturation", str(graph_dir), args.seed, False) for ch in _split(idents, args.client_procs)]
             cpu0, pg0 = app.cpu_s(), postgres_cpu_s()
             r_runs.append(_run_pool(_app_clients, chunks, ctx))
             app_cpu, pg_cpu = app_cpu + app.cpu_s() - cpu0, pg_cpu + postgres_cpu_s() - pg0
@@ -632,8 +635,8 @@ def crowd(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) -> dict
         before = count_db(db_url)
         t0 = time.time() + 1.0
         allid = [(w, t, k) for (w, t), k in zip(idents, kinds)]
-        chunks = [(app.base_url, ch, t0, t0 + args.crowd_s, 0.0, "crowd", str(graph_dir), args.seed)
-                  for ch in _split(allid, args.crowd_procs)]
+        chunks = [(app.base_url, ch, t0, t0 + args.crowd_s, 0.0, "crowd", str(graph_dir), args.seed,
+                   args.rush_at_end) for ch in _split(allid, args.crowd_procs)]
         cpu0, w0 = app.cpu_s(), time.time()
         r = _run_pool(_app_clients, chunks, ctx)
         server_cores = (app.cpu_s() - cpu0) / max(1e-9, time.time() - w0)
@@ -724,6 +727,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--crowd-s", type=float, default=60.0)
     p.add_argument("--crowd-workers", type=int, default=200)
     p.add_argument("--crowd-procs", type=int, default=4)
+    p.add_argument("--rush-at-end", action="store_true",
+                   help="the crowd's old ending: when the window closes, each worker finishes its task without "
+                        "pauses (every worker's remaining requests land in the last second)")
     p.add_argument("--rank-share", type=float, default=0.5, help="share of crowd workers who rank (the rest describe)")
     p.add_argument("--workers-per-item", type=int, default=3)
     p.add_argument("--pairs", type=int, default=20_000)
