@@ -692,8 +692,8 @@ def markdown(results: dict) -> str:
                      f"{s['app']['db']['duplicated']} | {s['app']['replay_bad']} of {s['app']['replays']} | "
                      f"{s.get('load_average')} |")
     lines += ["", "| database | workers | requests/s | p50 ms | p95 ms | p99 ms | pages+posts p95 ms | rank stored "
-              "| routes stored | lost | duplicated | errors | server cores busy | client cores busy | client lag p95 ms "
-              "| load average |",
+              "| routes stored | lost | duplicated | errors | server cores busy | client cores busy "
+              "| client lag p95 ms | load average |",
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for c in results.get("crowd", []):
         la = c["latency_all"]
