@@ -20,7 +20,7 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from .db import begin_write
+from .db import begin_write, reading
 from .models import Assignment, Batch, Submission, Worker, utcnow
 
 
@@ -244,6 +244,8 @@ def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answ
                        paste_events=paste_events, signals=signals, sampled=sampled, now=now)
     p.update(p_batch=None, p_expires=now + dt.timedelta(seconds=lease_s), p_ext_a=external_assignment_id,
              p_ext_t=external_task_id)
+    if s.get_bind().dialect.name == "postgresql":
+        return _pg_submit_and_claim(s, assignment, worker, p, lease_s=lease_s)
     begin_write(s)
     conn = s.connection()
     try:
@@ -275,6 +277,73 @@ def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answ
                   external_task_id=external_task_id, now=now)
         nxt = a.id if a is not None else None
     return stored, nxt
+
+
+def _pg_submit_and_claim(s: Session, assignment: Assignment, worker: Worker, p: dict, *,
+                         lease_s: int) -> tuple[SubmitResult, str | None]:
+    """PostgreSQL: ``submit_and_claim``'s writes as one statement, so one round trip.
+
+    Run on the request's autocommit connection (``db.reading``), the statement is
+    its own transaction: no BEGIN and COMMIT round trips. Its parts see one
+    snapshot, so the lease just submitted still reads as held; the held-lease
+    step leaves it out by id. A conflict on a UNIQUE constraint (a parallel
+    request of this worker) fails the whole statement, and the two steps then run
+    apart, as on SQLite.
+    """
+    try:
+        sid, nxt = reading(s).execute(_pg_submit_and_claim_statement(), p).one()
+        s.commit()
+    except IntegrityError:
+        s.rollback()
+        stored = submit(s, assignment, worker, answer=p["p_answer"], time_s=p["p_time_s"],
+                        keystrokes=p["p_keystrokes"], paste_events=p["p_paste_events"], signals=p["p_signals"],
+                        sampled=p["p_sampled"], now=p["p_now"])
+        if stored.status != "stored":
+            return stored, None
+        sid, nxt = stored.submission_id, None
+    if sid is None:
+        return _after_miss(s, assignment.id, worker.id), None
+    if nxt is None:  # only open slots are taken in the statement; lapsed leases and the re-check here
+        a = claim(s, worker.id, assignment.kind, lease_s=lease_s, external_assignment_id=p["p_ext_a"],
+                  external_task_id=p["p_ext_t"], now=p["p_now"])
+        nxt = a.id if a is not None else None
+    return SubmitResult("stored", sid), nxt
+
+
+@functools.lru_cache(maxsize=None)
+def _pg_submit_and_claim_statement():
+    """Build the one-statement submit and claim (data-modifying CTEs; PostgreSQL only) once.
+
+    ``sub`` marks the lease submitted; ``ins`` inserts the answer only if it did;
+    ``counted`` counts it for the worker; ``held`` extends another lease of this kind
+    the worker holds; ``claimed`` takes the next open slot when nothing is held.
+    The result is one row: the submission id (NULL when the lease was no longer
+    the worker's) and the next assignment (NULL when none was taken).
+    """
+    sub = _SUBMIT_UPDATE.returning(_A.c.id).cte("sub")
+    cols = ["assignment_id", "item_id", "worker_id", "kind", "platform", "source", "answer", "started_at",
+            "submitted_at", "time_s", "keystrokes", "paste_events", "signals", "sampled", "review"]
+    params = ["p_aid", "p_item", "p_worker", "p_kind", "p_platform", "p_source", "p_answer", "p_started", "p_now",
+              "p_time_s", "p_keystrokes", "p_paste_events", "p_signals", "p_sampled"]
+    values = [sa.bindparam(name, type_=_S.c[col].type) for name, col in zip(params, cols)]
+    values.append(sa.literal("pending", _S.c.review.type))
+    ins = (sa.insert(_S).from_select(cols, sa.select(*values).select_from(sub))
+           .returning(_S.c.id).cte("ins"))
+    stored = sa.select(ins.c.id).exists()
+    counted = (sa.update(_W).where(_W.c.id == sa.bindparam("p_worker"), stored)
+               .values(n_submissions=_W.c.n_submissions + 1).cte("counted"))
+    other = sa.orm.aliased(Assignment)
+    held_id = (sa.select(other.id).where(other.worker_id == sa.bindparam("p_worker"), other.kind == sa.bindparam("p_kind"),
+                                          other.status == "leased", other.id != sa.bindparam("p_aid"))
+               .order_by(other.leased_at).limit(1).scalar_subquery())
+    held = (sa.update(_A).where(_A.c.id == held_id, _A.c.worker_id == sa.bindparam("p_worker"),
+                                _A.c.status == "leased", stored)
+            .values(lease_expires_at=_dt_param("p_expires")).returning(_A.c.id).cte("held"))
+    claimed = (_claim_statement(True, False).where(stored, ~sa.select(held.c.id).exists())
+               .cte("claimed"))
+    return sa.select(sa.select(ins.c.id).scalar_subquery().label("sid"),
+                     sa.func.coalesce(sa.select(held.c.id).scalar_subquery(),
+                                      sa.select(claimed.c.id).scalar_subquery()).label("next_id")).add_cte(counted)
 
 
 def _after_miss(s: Session, assignment_id: str, worker_id: str) -> SubmitResult:

@@ -13,6 +13,7 @@ import fcntl
 import logging
 import os
 import threading
+import time
 import weakref
 from pathlib import Path
 from typing import Iterator
@@ -70,7 +71,40 @@ def make_engine(url: str, *, busy_timeout_ms: int = 10_000) -> Engine:
         return engine
     # READ COMMITTED (PostgreSQL's own default, pinned here): every statement reads
     # afresh, which the conditional UPDATEs in allocation.py and begin_write rely on.
-    return sa.create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10, isolation_level="READ COMMITTED")
+    engine = sa.create_engine(url, pool_size=5, max_overflow=10, isolation_level="READ COMMITTED")
+    _ping_when_idle(engine)
+    return engine
+
+
+PING_IDLE_S = 5.0  # a pooled connection idle for longer is pinged before use
+
+
+def _ping_when_idle(engine: Engine) -> None:
+    """Check a pooled connection before use, with a round trip only when it sat idle.
+
+    ``pool_pre_ping`` pings on every checkout: one round trip per request, a tenth
+    of a ranking answer's. A connection handed back a moment ago is alive unless the
+    server went away in between; one idle for ``PING_IDLE_S`` or more (the server may have
+    restarted, a proxy may have dropped it) is pinged. A failed check raises
+    ``DisconnectionError``, on which the pool drops the connection and tries a new
+    one (SQLAlchemy's documented pessimistic-disconnect recipe).
+    """
+
+    @sa.event.listens_for(engine, "checkin")
+    def _idle_from(dbapi_conn, record):
+        record.info["t2n_idle_since"] = time.monotonic()
+
+    @sa.event.listens_for(engine, "checkout")
+    def _check(dbapi_conn, record, proxy):
+        since = record.info.pop("t2n_idle_since", None)
+        if getattr(dbapi_conn, "closed", False):
+            raise sa.exc.DisconnectionError("the pooled connection is closed")
+        if since is None or time.monotonic() - since < PING_IDLE_S:
+            return  # new, or back from use a moment ago
+        try:
+            engine.dialect.do_ping(dbapi_conn)
+        except engine.dialect.loaded_dbapi.Error as e:
+            raise sa.exc.DisconnectionError(f"the pooled connection failed its ping: {e}") from e
 
 
 def _begin_immediate(dbapi_conn, gate: _WriteGate | None) -> _WriteGate | None:

@@ -117,7 +117,9 @@ def _load_worker():
         abort(403, description="This link has expired or is not valid. Please open the task again from your "
                                "invitation or from the crowd platform.")
     task_page = request.endpoint == "worker.task"
-    conn = db.reading(db.session()) if task_page and request.method == "GET" else db.session().connection()
+    # The task page and its post read in autocommit on PostgreSQL (see ``db.reading``);
+    # a write still gets a transaction of its own from ``db.begin_write``.
+    conn = db.reading(db.session()) if task_page else db.session().connection()
     aid = (request.view_args or {}).get("aid") if task_page else None
     if isinstance(aid, str) and len(aid) <= 32:
         # The task page and its post: the worker and the task in one round trip.

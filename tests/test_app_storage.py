@@ -295,3 +295,106 @@ def test_simulated_workers_are_labelled(app, tmp_path):
     app.test_cli_runner().invoke(args=["export", "--out", str(out)])
     rec = json.loads((out / "descriptions.jsonl").read_text())
     assert rec["source"] == "simulated" and rec["platform"] == "simulated"
+
+
+def test_a_double_clicked_ranking_answer_stores_once_and_takes_one_next_pair(sapp):
+    """Six copies of one answer at once: one submission, one next lease, every reply a redirect."""
+    c = sapp.test_client()
+    base = arrive(c, "doubler")
+    qualify_directly(sapp, "doubler")
+    path, html = claim(c, base, "rank")
+    form = {"csrf_token": csrf_of(html, "rank-form"), "choice": "right"}
+    replies, start = [], threading.Barrier(6)
+
+    def post():
+        start.wait()
+        r = sapp.test_client().post(path, data=form)
+        replies.append((r.status_code, r.headers.get("Location", "")))
+
+    threads = [threading.Thread(target=post) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert [code for code, _ in replies] == [303] * 6
+    nexts = {loc.rsplit("/", 1)[-1] for _, loc in replies if "/task/" in loc}
+    assert len(nexts) == 1  # whoever won handed out the next pair; the others were sent on
+    with sapp.app_context():
+        s = db.session()
+        subs = s.execute(sa.select(Submission.assignment_id, Submission.answer, Submission.worker_id)).all()
+        assert [(r.assignment_id, r.answer["choice"], r.worker_id) for r in subs] == [
+            (path.rsplit("/", 1)[-1], "right", "selfhosted:doubler")]
+        held = s.scalars(sa.select(Assignment.id).where(Assignment.worker_id == "selfhosted:doubler",
+                                                        Assignment.status == "leased")).all()
+        assert held == list(nexts)
+        assert s.get(Worker, "selfhosted:doubler").n_submissions == 1
+
+
+def test_a_ranking_answer_hands_back_a_lease_the_worker_still_holds(sapp):
+    """A worker with a second pair open (another tab) gets that one next, its lease extended, nothing new."""
+    c = sapp.test_client()
+    base = arrive(c, "twotabs")
+    qualify_directly(sapp, "twotabs")
+    path, html = claim(c, base, "rank")
+    first = path.rsplit("/", 1)[-1]
+    with sapp.app_context():
+        s = db.session()
+        other = s.scalar(sa.select(Assignment.id).where(
+            Assignment.kind == "rank", Assignment.status == "open",
+            Assignment.item_id != s.get(Assignment, first).item_id).order_by(Assignment.id).limit(1))
+        soon = utcnow() + dt.timedelta(seconds=5)
+        s.execute(sa.update(Assignment).where(Assignment.id == other).values(
+            status="leased", worker_id="selfhosted:twotabs", leased_at=utcnow(), lease_expires_at=soon))
+        s.commit()
+        n_leases = s.scalar(sa.select(sa.func.sum(Assignment.lease_count)))
+    r = c.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "left"})
+    assert r.status_code == 303 and r.headers["Location"].endswith(f"/task/{other}")
+    with sapp.app_context():
+        s = db.session()
+        a = s.get(Assignment, other)
+        assert a.status == "leased" and a.lease_expires_at > soon + dt.timedelta(seconds=60)
+        assert s.scalar(sa.select(sa.func.sum(Assignment.lease_count))) == n_leases  # no new slot taken
+        assert s.get(Assignment, first).status == "submitted"
+    assert count(sapp, Submission) == 1
+
+
+def test_a_ranking_answer_to_a_lease_lost_meanwhile_is_refused_and_stores_nothing(sapp):
+    c = sapp.test_client()
+    base = arrive(c, "loser")
+    qualify_directly(sapp, "loser")
+    path, html = claim(c, base, "rank")
+    aid = path.rsplit("/", 1)[-1]
+    with sapp.app_context():
+        s = db.session()
+        _worker(s, "winner")
+        s.execute(sa.update(Assignment).where(Assignment.id == aid).values(worker_id="selfhosted:winner"))
+        s.commit()
+    r = c.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "left"})
+    assert r.status_code == 409 and "ran out" in r.get_data(as_text=True)
+    assert count(sapp, Submission) == 0
+    with sapp.app_context():
+        assert db.session().get(Worker, "selfhosted:loser").n_submissions == 0
+
+
+@pytest.mark.postgres
+def test_an_idle_pooled_connection_the_server_dropped_is_replaced(tmp_path, monkeypatch):
+    """PostgreSQL: a connection killed while idle in the pool is found by the idle ping, not by a 500."""
+    app = make_app(tmp_path, db_url_for("postgres", tmp_path))
+    try:
+        c = app.test_client()
+        base = arrive(c, "idler")
+        qualify_directly(app, "idler")
+        path, _ = claim(c, base, "rank")
+        eng = app.extensions["t2n_db"]["engine"]
+        assert eng.pool.checkedin() >= 1
+        killer = sa.create_engine(eng.url)
+        with killer.connect() as k:
+            n = k.execute(sa.text("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                                  "WHERE datname = current_database() AND pid <> pg_backend_pid() "
+                                  "AND usename = current_user")).scalar()
+        killer.dispose()
+        assert n >= 1
+        monkeypatch.setattr(db, "PING_IDLE_S", 0.0)  # every pooled connection counts as idle now
+        assert c.get(path).status_code == 200
+    finally:
+        app.extensions["t2n_db"]["engine"].dispose()
