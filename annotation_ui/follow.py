@@ -133,7 +133,9 @@ def _own(aid: str) -> Assignment:
 def _knows_route(s, a: Assignment) -> bool:
     """Did this worker describe the route (or write this very description)? Then they may not follow it."""
     p = _payload(a)
-    return g.worker.id == p.get("describer") or g.worker.id in importer.describers_of(s, a.item.region, p["route_id"])
+    region = a.item.region
+    return (g.worker.id == p.get("describer") or g.worker.id in importer.describers_of(s, region, p["route_id"])
+            or importer.has_describe_row(s, region, p["route_id"], g.worker.id))
 
 
 # -- pages -------------------------------------------------------------------------------
@@ -151,6 +153,10 @@ def next_follow():
         if a is None:
             break
         if not _knows_route(s, a):
+            # Following shows the route: the worker may never describe it afterwards.
+            db.begin_write(s)
+            importer.keep_off_describing(s, a.item.region, _payload(a)["route_id"], w.id)
+            s.commit()
             return redirect(url_for("follow.task", aid=a.id), 303)
         # A description of a route this worker described after the item was made: keep them off it.
         allocation.give_back(s, a.id, w.id)

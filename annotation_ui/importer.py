@@ -351,7 +351,7 @@ class FollowReport:
                 f"{self.excluded:,} describers kept off the instructions of routes they described.")
 
 
-def exclude_worker(s: Session, item_id: int, worker_id: str) -> bool:
+def exclude_worker(s: Session, item_id: int, worker_id: str, *, kind: str = "follow") -> bool:
     """Keep ``worker_id`` off ``item_id`` for good: an ``excluded`` assignment row in their name.
 
     The claim never hands out an excluded row (it has no batch and is not open), and
@@ -361,7 +361,7 @@ def exclude_worker(s: Session, item_id: int, worker_id: str) -> bool:
     if s.scalar(sa.select(Assignment.id).where(Assignment.item_id == item_id, Assignment.worker_id == worker_id)):
         return False
     low = s.scalar(sa.select(sa.func.min(Assignment.slot)).where(Assignment.item_id == item_id))
-    s.add(Assignment(id=new_id("x"), item_id=item_id, batch_id=None, kind="follow", slot=min(-1, (low or 0) - 1),
+    s.add(Assignment(id=new_id("x"), item_id=item_id, batch_id=None, kind=kind, slot=min(-1, (low or 0) - 1),
                      status="excluded", worker_id=worker_id, lease_count=0))
     s.flush()
     return True
@@ -373,6 +373,28 @@ def describers_of(s: Session, region: str, route_id: str) -> list[str]:
 
     return sorted(set(s.scalars(sa.select(Submission.worker_id).join(Item, Item.id == Submission.item_id)
                                 .where(Item.region == region, Item.kind == "describe", Item.key == route_id))))
+
+
+def describe_item_id(s: Session, region: str, route_id: str) -> int | None:
+    """Return the id of the route's describe item, if the app has one."""
+    return s.scalar(sa.select(Item.id).where(Item.region == region, Item.kind == "describe", Item.key == route_id))
+
+
+def has_describe_row(s: Session, region: str, route_id: str, worker_id: str) -> bool:
+    """Has the worker held (or done) the route's describe task? Then they have seen the route."""
+    iid = describe_item_id(s, region, route_id)
+    return iid is not None and s.scalar(sa.select(Assignment.id).where(
+        Assignment.item_id == iid, Assignment.worker_id == worker_id,
+        Assignment.status.in_(("leased", "submitted")))) is not None
+
+
+def keep_off_describing(s: Session, region: str, route_id: str, worker_id: str) -> bool:
+    """A follower has read the route's directions and seen its views: never let them describe it.
+
+    Returns True when an ``excluded`` row was added (the caller commits).
+    """
+    iid = describe_item_id(s, region, route_id)
+    return iid is not None and exclude_worker(s, iid, worker_id, kind="describe")
 
 
 def _exclude_describers(s: Session, item: Item, region: str, route_id: str, extra: list[str] = ()) -> int:

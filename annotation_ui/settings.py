@@ -110,6 +110,7 @@ ENV_VARS: dict[str, type] = {
     "TILE_URL": str,
     "DATA_DIR": str,
     "PROLIFIC_COMPLETION_CODE": str,
+    "PROLIFIC_VERIFY_ARRIVAL": str,
     "MTURK_PRODUCTION": str,
     "SESSION_COOKIE_SECURE": bool,
 }

@@ -758,10 +758,13 @@ class SimWorker:
             a, b = self._media(left), self._media(right)
             sa, sb = _salience_of_bytes(a), _salience_of_bytes(b)
             if sa is not None and sb is not None:
-                if abs(sa - sb) < 0.01 and "tie" in values:
+                from ranking.simulate import CrowdConfig
+
+                rule = CrowdConfig()  # the labelled crowd's tie margin, tie rate and flip rate
+                if abs(sa - sb) < rule.tie_margin and "tie" in values and self.rng.random() < rule.tie_rate:
                     return "tie"
                 best = "left" if sa > sb else "right"
-                if self.rng.random() < 0.1:  # the labelled crowd's flip rate
+                if self.rng.random() < rule.noise:
                     best = "right" if best == "left" else "left"
                 return best if best in values else values[0]
         return self.rng.choice([v for v in values if v != "tie"] or values)

@@ -174,6 +174,8 @@ def _arrive(name: str):
                                "Please open the task from the link you were given.")
     try:
         arrival = platform.arrival(request.args)
+        if not arrival.preview:
+            platform.check_arrival(arrival)  # Prolific: is this session really this participant's?
     except PlatformError as e:
         abort(403, description=str(e))
     kind = request.args.get("kind") if request.args.get("kind") in ("rank", "describe", "follow") else None

@@ -45,7 +45,8 @@ def _draw_view(rng: np.random.Generator, size: int, *, vivid: float, n_signs: in
         x += w
     for _ in range(n_signs):
         sw = int(rng.integers(size // 6, size // 3))
-        sh = int(rng.integers(size // 14, size // 7))
+        # A board, wider than tall (as the renderer draws them and the simulated eye expects).
+        sh = int(rng.integers(size // 14, max(size // 14 + 1, min(size // 7, int(sw / 1.6)))))
         sx = int(rng.integers(0, size - sw))
         sy = int(rng.integers(size // 4, max(size // 4 + 1, horizon - sh)))
         colour = _SIGN_COLOURS[int(rng.integers(len(_SIGN_COLOURS)))]

@@ -8,8 +8,12 @@ It makes no claim about human preference; it proves the training loop learns.
 The rule, computed from the pixels of the image actually served (the task's
 ``path_a`` / ``path_b``), in HSV with every channel in [0, 1]:
 
-    sign_area  = fraction of pixels with S >= 0.6 and V >= 0.5
-                 (the renderer draws named POI signs in saturated colours)
+    sign_area  = fraction of the image in sign-like patches: connected pixels
+                 with S >= 0.5 and V >= 0.4 that form a patch at least
+                 1.5 times as wide as it is tall and no more than 5% of the
+                 image (the renderer draws named POI signs as saturated boards
+                 with white lettering; a façade or a tree crown in a saturated
+                 colour is a large or tall patch and does not count)
     contrast   = standard deviation of S over the image
                  (façade colour contrast: grey streets score low)
     salience   = SIGN_WEIGHT * sign_area + CONTRAST_WEIGHT * contrast
@@ -39,8 +43,13 @@ log = logging.getLogger(__name__)
 
 SIGN_WEIGHT = 10.0
 CONTRAST_WEIGHT = 1.0
-SIGN_MIN_S = 0.6
-SIGN_MIN_V = 0.5
+# A small, far board's lettering blends into it (S of a purple board ~0.5), so the
+# eye takes S >= 0.5; brick façades reach that too and are told apart by shape.
+SIGN_MIN_S = 0.5
+SIGN_MIN_V = 0.4
+SIGN_MIN_ASPECT = 1.5  # a board is this many times wider than tall, at least
+SIGN_MAX_AREA = 0.05  # a patch larger than this share of the image is a wall, not a sign
+SIGN_MIN_PIXELS = 3
 #: Simulated timestamps count from here (fixed, so the output is reproducible).
 EPOCH = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 
@@ -78,8 +87,23 @@ def salience_parts(rgb: np.ndarray) -> tuple[float, float]:
 
     hsv = np.asarray(Image.fromarray(rgb).convert("HSV"), dtype=np.float32) / 255.0  # (H, W, 3)
     s, v = hsv[..., 1], hsv[..., 2]
-    sign_area = float(np.mean((s >= SIGN_MIN_S) & (v >= SIGN_MIN_V)))
-    return sign_area, float(s.std())
+    return _sign_area((s >= SIGN_MIN_S) & (v >= SIGN_MIN_V)), float(s.std())
+
+
+def _sign_area(mask: np.ndarray) -> float:
+    """Return the share of the image in sign-like patches of ``mask`` (wide, not large)."""
+    from scipy import ndimage
+
+    if not mask.any():
+        return 0.0
+    labels, n = ndimage.label(mask)  # 4-connected patches
+    area = np.bincount(labels.ravel(), minlength=n + 1)
+    boxes = ndimage.find_objects(labels)
+    height = np.array([0] + [b[0].stop - b[0].start for b in boxes])
+    width = np.array([0] + [b[1].stop - b[1].start for b in boxes])
+    sign = (width >= SIGN_MIN_ASPECT * height) & (area <= SIGN_MAX_AREA * mask.size) & (area >= SIGN_MIN_PIXELS)
+    sign[0] = False  # the background
+    return float(area[sign].sum() / mask.size)
 
 
 def salience(rgb: np.ndarray) -> float:

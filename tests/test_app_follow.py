@@ -121,6 +121,62 @@ def test_a_describer_of_the_same_route_is_kept_off_at_claim_time(described):
         s.rollback()
 
 
+def _describe_rows(app, worker: str) -> list[tuple[str, str]]:
+    """(route key, status) of every describe row of ``worker``."""
+    with app.app_context():
+        s = db.session()
+        rows = s.execute(sa.select(Item.key, Assignment.status).join(Item, Item.id == Assignment.item_id)
+                         .where(Assignment.worker_id == f"selfhosted:{worker}", Item.kind == "describe")).all()
+        s.rollback()
+        return sorted((k, st) for k, st in rows)
+
+
+def test_a_follower_is_never_given_the_route_to_describe_afterwards(described):
+    app, _ = described
+    f = Follower(app, "reader")
+    f.start()  # the instruction and the start view of ROUTE: the reader now knows the route
+    assert _describe_rows(app, "reader") == [(ROUTE, "excluded")]
+    seen = []
+    while True:
+        r = f.client.get(f"{f.base}/next/describe")
+        if r.status_code != 303:
+            break
+        aid = r.headers["Location"].rsplit("/", 1)[-1]
+        with app.app_context():
+            s = db.session()
+            a = s.get(Assignment, aid)
+            seen.append(a.item.key)
+            s.rollback()
+        assert f.client.post(f"{r.headers['Location']}/return",
+                             data={"csrf_token": csrf_of(f.client.get(r.headers["Location"]).get_data(as_text=True),
+                                                         "describe-form")}).status_code == 303
+        with app.app_context():  # keep them off the one just returned, to walk the whole pool
+            s = db.session()
+            importer.exclude_worker(s, s.get(Assignment, aid).item_id, "selfhosted:reader", kind="describe")
+            s.commit()
+    assert seen and ROUTE not in seen
+
+
+def test_a_worker_holding_the_routes_describe_task_does_not_follow_it(described):
+    app, _ = described
+    client = app.test_client()
+    base = qualified_worker(app, client, "holder")
+    while True:  # take describe tasks until this worker holds ROUTE's
+        r = client.get(f"{base}/next/describe")
+        assert r.status_code == 303
+        if (ROUTE, "leased") in _describe_rows(app, "holder"):
+            break
+        html = client.get(r.headers["Location"]).get_data(as_text=True)
+        client.post(f"{r.headers['Location']}/return", data={"csrf_token": csrf_of(html, "describe-form")})
+        with app.app_context():
+            s = db.session()
+            importer.exclude_worker(s, s.get(Assignment, r.headers["Location"].rsplit("/", 1)[-1]).item_id,
+                                    "selfhosted:holder", kind="describe")
+            s.commit()
+    r = client.get(f"{base}/follow/next")
+    assert r.status_code == 200 and "no more directions to follow" in r.get_data(as_text=True)
+
+
 def test_the_page_shows_the_instruction_and_the_view_but_never_the_route(described):
     app, _ = described
     f = Follower(app, "walker")

@@ -446,3 +446,71 @@ def test_token_expiry_is_honoured(app, client):
     r = client.get("/", query_string={"token": tok})
     assert r.status_code == 403 and "expired" in r.get_data(as_text=True)
 
+
+
+# -- Prolific: the arrival confirmed with the API (fake server on a real socket) -------------
+@pytest.fixture
+def fake_prolific():
+    from test_platforms_prolific import FakeProlific
+
+    fake = FakeProlific()
+    yield fake
+    fake.close()
+
+
+def _verifying_app(tmp_path, fake, monkeypatch, mode="auto"):
+    monkeypatch.setenv("PROLIFIC_TOKEN", "t0ken-for-tests")
+    return make_app(tmp_path, CROWD_PLATFORMS="selfhosted,prolific", PROLIFIC_COMPLETION_CODE="C0DE1234",
+                    PROLIFIC_API_BASE=fake.base_url, PROLIFIC_VERIFY_ARRIVAL=mode)
+
+
+def _workers(app) -> list[str]:
+    with app.app_context():
+        return list(db.session().scalars(sa.select(Worker.id).order_by(Worker.id)))
+
+
+def test_prolific_arrival_is_confirmed_with_the_api_once(tmp_path, fake_prolific, monkeypatch):
+    fake_prolific.on("GET", f"submissions/{SESSION}/",
+                     (200, {}, {"id": SESSION, "participant": PID, "study_id": STUDY, "status": "ACTIVE"}))
+    app = _verifying_app(tmp_path, fake_prolific, monkeypatch)
+    c = app.test_client()
+    args = {"PROLIFIC_PID": PID, "STUDY_ID": STUDY, "SESSION_ID": SESSION}
+    assert c.get("/", query_string=args).status_code == 303
+    assert c.get("/", query_string=args).status_code == 303  # a reload: remembered, no second API call
+    assert [(r["method"], r["path"], r["auth"]) for r in fake_prolific.requests] == [
+        ("GET", f"/api/v1/submissions/{SESSION}/", "Token t0ken-for-tests")]
+    assert _workers(app) == [f"prolific:{PID}"]
+
+
+def test_a_forged_prolific_pid_is_turned_away_and_nothing_is_written(tmp_path, fake_prolific, monkeypatch):
+    someone = "5f" + "b" * 22
+    fake_prolific.on("GET", f"submissions/{SESSION}/",
+                     (200, {}, {"id": SESSION, "participant": someone, "study_id": STUDY, "status": "ACTIVE"}))
+    fake_prolific.on("GET", "submissions/" + "7d" + "0" * 22 + "/", (404, {}, {"error": "Not found"}))
+    app = _verifying_app(tmp_path, fake_prolific, monkeypatch)
+    c = app.test_client()
+    r = c.get("/", query_string={"PROLIFIC_PID": PID, "STUDY_ID": STUDY, "SESSION_ID": SESSION})
+    assert r.status_code == 403 and "Prolific does not know this session" in r.get_data(as_text=True)
+    r = c.get("/", query_string={"PROLIFIC_PID": PID, "STUDY_ID": STUDY, "SESSION_ID": "7d" + "0" * 22})
+    assert r.status_code == 403
+    assert _workers(app) == []
+
+
+@pytest.mark.parametrize("mode, expected", [("check", 303), ("require", 403)])
+def test_when_prolific_cannot_be_asked_check_lets_in_and_require_turns_away(tmp_path, fake_prolific, monkeypatch,
+                                                                            caplog, mode, expected):
+    fake_prolific.on("GET", f"submissions/{SESSION}/", *[(503, {}, {"error": "down"})] * 4)
+    app = _verifying_app(tmp_path, fake_prolific, monkeypatch, mode)
+    r = app.test_client().get("/", query_string={"PROLIFIC_PID": PID, "STUDY_ID": STUDY, "SESSION_ID": SESSION})
+    assert r.status_code == expected
+    assert len(fake_prolific.requests) == 2  # one retry, then the arrival goes on (or stops)
+    assert "Could not confirm Prolific session" in caplog.text
+    assert "t0ken-for-tests" not in caplog.text and "t0ken-for-tests" not in r.get_data(as_text=True)
+    assert _workers(app) == ([f"prolific:{PID}"] if expected == 303 else [])
+
+
+def test_prolific_verification_needs_a_token(tmp_path, monkeypatch):
+    monkeypatch.delenv("PROLIFIC_TOKEN", raising=False)
+    with pytest.raises(Exception, match="PROLIFIC_TOKEN"):
+        make_app(tmp_path, CROWD_PLATFORMS="prolific", PROLIFIC_COMPLETION_CODE="C0DE1234",
+                 PROLIFIC_VERIFY_ARRIVAL="require")

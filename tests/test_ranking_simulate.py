@@ -35,17 +35,25 @@ def _truth(panos, tasks):
 
 
 def test_rule_prefers_signs_and_colour_contrast():
-    grey = np.full((40, 40, 3), 128, np.uint8)
+    grey = np.full((100, 100, 3), 128, np.uint8)
     facade = grey.copy()
-    facade[:, :20] = (170, 120, 90)  # a muted brick façade beside a grey one
-    sign = facade.copy()
-    im = Image.fromarray(sign)
-    ImageDraw.Draw(im).rectangle([5, 5, 24, 14], fill=(230, 20, 20))
+    facade[:, :50] = (168, 92, 70)  # a brick façade (saturated, but a wall: large) beside a grey one
+    facade[60:90, 70:74] = (20, 150, 40)  # a green post: saturated, but tall
+    im = Image.fromarray(facade.copy())
+    ImageDraw.Draw(im).rectangle([55, 5, 74, 14], fill=(230, 20, 20))  # a 20 x 10 sign board
     sign = np.asarray(im)
     assert salience_parts(grey) == (0.0, 0.0)
     assert salience_parts(facade)[0] == 0.0 and salience_parts(facade)[1] > 0.1
-    assert salience_parts(sign)[0] == pytest.approx(20 * 10 / 1600)
+    assert salience_parts(sign)[0] == pytest.approx(20 * 10 / 10_000)
     assert salience(grey) < salience(facade) < salience(sign)
+
+
+def test_a_small_far_sign_with_lettering_counts():
+    """A far board whose lettering blends into it (S about 0.5 once rendered) is still a sign."""
+    wall = np.full((100, 100, 3), (196, 196, 190), np.uint8)
+    im = Image.fromarray(wall.copy())
+    ImageDraw.Draw(im).rectangle([30, 40, 51, 45], fill=(106, 61, 128))  # 22 x 6 px, S 0.52
+    assert salience_parts(np.asarray(im))[0] == pytest.approx(22 * 6 / 10_000)
 
 
 def test_noiseless_crowd_follows_the_rule_and_labels_itself(setup):

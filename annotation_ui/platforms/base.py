@@ -57,6 +57,15 @@ class CrowdPlatform(ABC):
         ``{"kind": "post", "url": ..., "fields": {...}}`` (an auto-submitted form).
         """
 
+    def check_arrival(self, arrival: Arrival) -> str:
+        """Confirm an arrival with the platform itself, where it can; return how it went.
+
+        ``"unchecked"`` here (the URL parameters are all there is). A platform with
+        an API returns ``"verified"``, or ``"unverified"`` when its API could not be
+        asked, and raises ``PlatformError`` when the platform says the arrival is not real.
+        """
+        return "unchecked"
+
     def csp_frame_ancestors(self) -> str:
         """Return the ``frame-ancestors`` directive value for this platform."""
         return " ".join(self.frame_ancestors)
@@ -81,7 +90,9 @@ def get_platform(name: str, settings: Mapping) -> CrowdPlatform:
     - selfhosted: ``SECRET_KEY`` (required), ``INVITE_SALT``, ``INVITE_MAX_AGE_S``,
       ``SELFHOSTED_THANKS_URL`` (default ``/thanks``).
     - prolific: ``PROLIFIC_COMPLETION_CODE`` (required), ``PROLIFIC_STUDY_IDS``
-      (allowed study ids; empty = any).
+      (allowed study ids; empty = any), ``PROLIFIC_VERIFY_ARRIVAL`` (``auto``: ask
+      the API on arrival when ``PROLIFIC_TOKEN`` is set; ``check``; ``require``;
+      ``off``), ``PROLIFIC_API_BASE`` (default the public API).
     - mturk: ``MTURK_SUBMIT_HOSTS`` (subset of the two MTurk hosts; default both).
     """
     key = (name or "").strip().lower()

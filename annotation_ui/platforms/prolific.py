@@ -46,6 +46,9 @@ REJECTION_CATEGORIES = frozenset({
     "LOW_EFFORT", "MALINGERING", "NO_CODE", "BAD_CODE", "NO_DATA", "UNSUPP_DEVICE", "OTHER",
 })
 MIN_REJECT_MESSAGE = 100
+#: PROLIFIC_VERIFY_ARRIVAL: ask the API on arrival (check: let in when it cannot be
+#: asked; require: turn away), never (off), or check when PROLIFIC_TOKEN is set (auto).
+VERIFY_MODES = ("auto", "off", "check", "require")
 
 
 class ProlificPlatform(CrowdPlatform):
@@ -57,7 +60,11 @@ class ProlificPlatform(CrowdPlatform):
     # The completion redirect follows a form post, and form-action governs it.
     form_targets = (PROLIFIC_ORIGIN,)
 
-    def __init__(self, completion_code: str, *, study_ids: tuple[str, ...] = ()):
+    #: How many confirmed (participant, session) pairs each process remembers (a reload asks no API).
+    VERIFIED_CACHE = 4096
+
+    def __init__(self, completion_code: str, *, study_ids: tuple[str, ...] = (), verify: str = "off",
+                 client_factory: Callable[[], "ProlificClient"] | None = None):
         if not isinstance(completion_code, str) or not COMPLETION_CODE_RE.fullmatch(completion_code):
             msg = (
                 f"PROLIFIC_COMPLETION_CODE must be 4-32 letters or digits (the study's COMPLETED code), "
@@ -68,15 +75,72 @@ class ProlificPlatform(CrowdPlatform):
             if not PROLIFIC_ID_RE.fullmatch(sid):
                 msg = f"PROLIFIC_STUDY_IDS holds {sid!r}, which is not a 24-hex Prolific study id."
                 raise PlatformConfigError(msg)
+        if verify not in VERIFY_MODES:
+            msg = f"PROLIFIC_VERIFY_ARRIVAL must be one of {', '.join(VERIFY_MODES)}, got {verify!r}."
+            raise PlatformConfigError(msg)
+        if verify != "off" and client_factory is None:
+            msg = "PROLIFIC_VERIFY_ARRIVAL needs the Prolific API: set PROLIFIC_TOKEN in the environment."
+            raise PlatformConfigError(msg)
         self.completion_code = completion_code
         self.study_ids = tuple(study_ids)
+        self.verify = verify
+        self._client_factory = client_factory
+        self._verified: dict[tuple[str, str, str], None] = {}
 
     @classmethod
     def from_settings(cls, settings: Mapping) -> "ProlificPlatform":
         ids = settings.get("PROLIFIC_STUDY_IDS") or ()
         if isinstance(ids, str):
             ids = tuple(s.strip() for s in ids.split(",") if s.strip())
-        return cls(settings.get("PROLIFIC_COMPLETION_CODE") or "", study_ids=tuple(ids))
+        verify = str(settings.get("PROLIFIC_VERIFY_ARRIVAL") or "auto").strip().lower()
+        has_token = bool(os.environ.get("PROLIFIC_TOKEN"))
+        if verify == "auto":
+            verify = "check" if has_token else "off"
+        factory = None
+        if verify != "off" and has_token:
+            base = str(settings.get("PROLIFIC_API_BASE") or API_BASE)
+
+            def factory() -> ProlificClient:
+                # An arrival waits on this: a short timeout and one retry, not the batch defaults.
+                return ProlificClient(base_url=base, timeout_s=5.0, max_retries=1, backoff_s=0.2, max_wait_s=2.0)
+
+        return cls(settings.get("PROLIFIC_COMPLETION_CODE") or "", study_ids=tuple(ids), verify=verify,
+                   client_factory=factory)
+
+    def check_arrival(self, arrival: Arrival) -> str:
+        """Ask Prolific whether the arrival's session is this participant's, in this study.
+
+        A session Prolific gives to another participant or study (a forged
+        ``PROLIFIC_PID``) raises ``PlatformError``. When the API cannot be asked,
+        ``check`` lets the participant in (``"unverified"``, logged; ``reconcile``
+        compares every session afterwards) and ``require`` turns them away.
+        """
+        if self.verify == "off" or self._client_factory is None:
+            return "unchecked"
+        key = (arrival.worker_id or "", arrival.external_assignment_id or "", arrival.external_task_id or "")
+        if key in self._verified:
+            return "verified"
+        try:
+            with self._client_factory() as client:
+                ok = client.verify_session(arrival)
+        except ProlificAPIError as e:
+            if e.status == 404:
+                ok = False  # no such session on Prolific
+            else:
+                log.warning("Could not confirm Prolific session %s with the API (%s).", key[1], e)
+                if self.verify == "require":
+                    msg = ("We could not confirm your Prolific session just now. Please wait a minute and open the "
+                           "study again from Prolific.")
+                    raise PlatformError(msg) from None
+                return "unverified"
+        if not ok:
+            msg = ("Prolific does not know this session for your participant id and study. Please return to "
+                   "Prolific and open the study from there.")
+            raise PlatformError(msg)
+        if len(self._verified) >= self.VERIFIED_CACHE:
+            self._verified.pop(next(iter(self._verified)))
+        self._verified[key] = None
+        return "verified"
 
     def arrival(self, args: Mapping[str, str]) -> Arrival:
         pid = check_text_param(args, "PROLIFIC_PID", PROLIFIC_ID_RE, "Prolific participant id")
