@@ -333,9 +333,11 @@ def _pg_submit_and_claim_statement():
     counted = (sa.update(_W).where(_W.c.id == sa.bindparam("p_worker"), stored)
                .values(n_submissions=_W.c.n_submissions + 1).cte("counted"))
     other = sa.orm.aliased(Assignment)
+    # Newest first, through ix_assignments_worker_status: the worker's live leases are its
+    # newest entries there; the older ones are dead versions of leases since submitted.
     held_id = (sa.select(other.id).where(other.worker_id == sa.bindparam("p_worker"), other.kind == sa.bindparam("p_kind"),
                                           other.status == "leased", other.id != sa.bindparam("p_aid"))
-               .order_by(other.leased_at).limit(1).scalar_subquery())
+               .order_by(other.leased_at.desc()).limit(1).scalar_subquery())
     held = (sa.update(_A).where(_A.c.id == held_id, _A.c.worker_id == sa.bindparam("p_worker"),
                                 _A.c.status == "leased", stored)
             .values(lease_expires_at=_dt_param("p_expires")).returning(_A.c.id).cte("held"))

@@ -110,6 +110,10 @@ class Assignment(Base):
         # Walks open slots in hand-out order, so a claim reads a few rows, not the table;
         # leased slots (few: one per active worker) are found through it too.
         sa.Index("ix_assignments_open_order", "kind", "status", "slot", "item_id"),
+        # A worker's assignments by status (migration 0004): the leases they hold are found
+        # without walking every lease handed out lately, which PostgreSQL keeps as dead
+        # index entries until a vacuum. Its prefix serves the lookups by worker alone.
+        sa.Index("ix_assignments_worker_status", "worker_id", "status", "kind", "leased_at"),
     )
     id: Mapped[str] = mapped_column(sa.String(32), primary_key=True)
     item_id: Mapped[int] = mapped_column(sa.ForeignKey("items.id", ondelete="CASCADE"))
@@ -119,7 +123,7 @@ class Assignment(Base):
     # open | leased | submitted | excluded (a worker who must never get this item: the
     # author of the description a follow item is made from; never handed out)
     status: Mapped[str] = mapped_column(sa.String(16), default="open")
-    worker_id: Mapped[str | None] = mapped_column(sa.ForeignKey("workers.id"), index=True)
+    worker_id: Mapped[str | None] = mapped_column(sa.ForeignKey("workers.id"))
     leased_at: Mapped[dt.datetime | None]
     served_at: Mapped[dt.datetime | None]
     lease_expires_at: Mapped[dt.datetime | None]

@@ -39,9 +39,9 @@ def test_migrations_create_every_table_at_head(sapp):
     names = set(sa.inspect(eng).get_table_names())
     assert {"regions", "batches", "items", "workers", "assignments", "submissions", "qualification_attempts",
             "payments", "follow_steps", "alembic_version"} <= names
-    assert db.current_revision(eng) == "0003"
+    assert db.current_revision(eng) == "0004"
     db.upgrade(eng)  # a second upgrade is a no-op
-    assert db.current_revision(eng) == "0003"
+    assert db.current_revision(eng) == "0004"
 
 
 def test_models_match_the_migrations_and_downgrade_works(sapp):
@@ -58,7 +58,7 @@ def test_models_match_the_migrations_and_downgrade_works(sapp):
     command.downgrade(cfg, "0001")
     assert db.current_revision(eng) == "0001"
     command.upgrade(cfg, "head")
-    assert db.current_revision(eng) == "0003"
+    assert db.current_revision(eng) == "0004"
 
 
 def test_sqlite_runs_in_wal_mode_with_busy_timeout(app):
@@ -398,3 +398,17 @@ def test_an_idle_pooled_connection_the_server_dropped_is_replaced(tmp_path, monk
         assert c.get(path).status_code == 200
     finally:
         app.extensions["t2n_db"]["engine"].dispose()
+
+
+def test_the_held_lease_lookup_uses_the_worker_status_index(sapp):
+    """"Does this worker hold a lease?" reads this worker's rows, not every lease of the kind."""
+    eng = sapp.extensions["t2n_db"]["engine"]
+    q = ("SELECT id FROM assignments WHERE worker_id = 'selfhosted:x' AND kind = 'rank' AND status = 'leased' "
+         "ORDER BY leased_at DESC LIMIT 1")
+    with eng.connect() as conn:
+        if eng.dialect.name == "sqlite":
+            plan = " ".join(str(r[-1]) for r in conn.exec_driver_sql("EXPLAIN QUERY PLAN " + q))
+        else:
+            conn.exec_driver_sql("SET enable_seqscan = off")  # a tiny test table would be scanned whole
+            plan = " ".join(r[0] for r in conn.exec_driver_sql("EXPLAIN " + q))
+    assert "ix_assignments_worker_status" in plan, plan
