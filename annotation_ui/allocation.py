@@ -244,23 +244,9 @@ def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answ
                        paste_events=paste_events, signals=signals, sampled=sampled, now=now)
     p.update(p_batch=None, p_expires=now + dt.timedelta(seconds=lease_s), p_ext_a=external_assignment_id,
              p_ext_t=external_task_id)
-    if s.get_bind().dialect.name == "postgresql":
-        return _pg_submit_and_claim(s, assignment, worker, p, lease_s=lease_s)
-    begin_write(s)
-    conn = s.connection()
+    write = _write_pg if s.get_bind().dialect.name == "postgresql" else _write_in_transaction
     try:
-        sid = _store_answer(conn, p)
-        if sid is None:
-            s.rollback()
-            return _after_miss(s, assignment.id, worker.id), None
-        stored = SubmitResult("stored", sid)
-        nxt = conn.execute(_HELD, p).scalar()
-        if nxt is not None and conn.execute(_EXTEND_HELD, {**p, "p_held": nxt}).rowcount != 1:
-            nxt = None  # (PostgreSQL) given back meanwhile
-        if nxt is None:
-            nxt = (conn.execute(_claim_statement(True, False), p).scalar()
-                   or conn.execute(_claim_statement(False, False), p).scalar())
-        s.commit()
+        sid, nxt = write(s, p)
     except IntegrityError:
         # A parallel request of this worker won a slot of the same item (or stored this
         # answer): nothing was written. Take the two steps apart; each resolves its race.
@@ -269,45 +255,52 @@ def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answ
                         paste_events=paste_events, signals=signals, sampled=sampled, now=now)
         if stored.status != "stored":
             return stored, None
-        nxt = None
+        sid, nxt = stored.submission_id, None
+    if sid is None:
+        return _after_miss(s, assignment.id, worker.id), None
     if nxt is None:
-        # Nothing matched here; ``claim`` re-checks (on PostgreSQL, SKIP LOCKED may have
-        # passed the last rows while a parallel claim held them).
+        # Nothing matched here; ``claim`` re-checks from the start (lapsed leases too; on
+        # PostgreSQL, SKIP LOCKED may have passed the last rows while a parallel claim held them).
         a = claim(s, worker.id, assignment.kind, lease_s=lease_s, external_assignment_id=external_assignment_id,
                   external_task_id=external_task_id, now=now)
         nxt = a.id if a is not None else None
-    return stored, nxt
+    return SubmitResult("stored", sid), nxt
 
 
-def _pg_submit_and_claim(s: Session, assignment: Assignment, worker: Worker, p: dict, *,
-                         lease_s: int) -> tuple[SubmitResult, str | None]:
+def _write_in_transaction(s: Session, p: dict) -> tuple[int | None, str | None]:
+    """``submit_and_claim``'s writes as statements in one write transaction (SQLite's way).
+
+    Returns (submission id, next assignment id); (None, None) when the lease was no
+    longer the worker's, with nothing written.
+    """
+    begin_write(s)
+    conn = s.connection()
+    sid = _store_answer(conn, p)
+    if sid is None:
+        s.rollback()
+        return None, None
+    nxt = conn.execute(_HELD, p).scalar()
+    if nxt is not None and conn.execute(_EXTEND_HELD, {**p, "p_held": nxt}).rowcount != 1:
+        nxt = None  # given back meanwhile
+    if nxt is None:
+        nxt = (conn.execute(_claim_statement(True, False), p).scalar()
+               or conn.execute(_claim_statement(False, False), p).scalar())
+    s.commit()
+    return sid, nxt
+
+
+def _write_pg(s: Session, p: dict) -> tuple[int | None, str | None]:
     """PostgreSQL: ``submit_and_claim``'s writes as one statement, so one round trip.
 
     Run on the request's autocommit connection (``db.reading``), the statement is
     its own transaction: no BEGIN and COMMIT round trips. Its parts see one
     snapshot, so the lease just submitted still reads as held; the held-lease
-    step leaves it out by id. A conflict on a UNIQUE constraint (a parallel
-    request of this worker) fails the whole statement, and the two steps then run
-    apart, as on SQLite.
+    step leaves it out by id. A conflict on a UNIQUE constraint fails the whole
+    statement (``IntegrityError``, nothing written). Only open slots are taken here.
     """
-    try:
-        sid, nxt = reading(s).execute(_pg_submit_and_claim_statement(), p).one()
-        s.commit()
-    except IntegrityError:
-        s.rollback()
-        stored = submit(s, assignment, worker, answer=p["p_answer"], time_s=p["p_time_s"],
-                        keystrokes=p["p_keystrokes"], paste_events=p["p_paste_events"], signals=p["p_signals"],
-                        sampled=p["p_sampled"], now=p["p_now"])
-        if stored.status != "stored":
-            return stored, None
-        sid, nxt = stored.submission_id, None
-    if sid is None:
-        return _after_miss(s, assignment.id, worker.id), None
-    if nxt is None:  # only open slots are taken in the statement; lapsed leases and the re-check here
-        a = claim(s, worker.id, assignment.kind, lease_s=lease_s, external_assignment_id=p["p_ext_a"],
-                  external_task_id=p["p_ext_t"], now=p["p_now"])
-        nxt = a.id if a is not None else None
-    return SubmitResult("stored", sid), nxt
+    sid, nxt = reading(s).execute(_pg_submit_and_claim_statement(), p).one()
+    s.commit()
+    return sid, nxt
 
 
 @functools.lru_cache(maxsize=None)

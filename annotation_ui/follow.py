@@ -130,12 +130,11 @@ def _own(aid: str) -> Assignment:
     return a
 
 
-def _knows_route(s, a: Assignment) -> bool:
-    """Did this worker describe the route (or write this very description)? Then they may not follow it."""
-    p = _payload(a)
-    region = a.item.region
-    return (g.worker.id == p.get("describer") or g.worker.id in importer.describers_of(s, region, p["route_id"])
-            or importer.has_describe_row(s, region, p["route_id"], g.worker.id))
+def _knows_route(a: Assignment, describe_item: int | None) -> bool:
+    """Did this worker write this description, or hold or do the route's describe task? Then they may not follow it."""
+    if g.worker.id == _payload(a).get("describer"):
+        return True
+    return describe_item is not None and importer.holds_or_did(db.session(), describe_item, g.worker.id)
 
 
 # -- pages -------------------------------------------------------------------------------
@@ -152,11 +151,12 @@ def next_follow():
                              external_assignment_id=t.get("ea"), external_task_id=t.get("et"))
         if a is None:
             break
-        if not _knows_route(s, a):
-            # Following shows the route: the worker may never describe it afterwards.
-            db.begin_write(s)
-            importer.keep_off_describing(s, a.item.region, _payload(a)["route_id"], w.id)
-            s.commit()
+        describe_item = importer.describe_item_id(s, a.item.region, _payload(a)["route_id"])
+        if not _knows_route(a, describe_item):
+            if describe_item is not None:  # following shows the route: never describe it afterwards
+                db.begin_write(s)
+                importer.exclude_worker(s, describe_item, w.id, kind="describe")
+                s.commit()
             return redirect(url_for("follow.task", aid=a.id), 303)
         # A description of a route this worker described after the item was made: keep them off it.
         allocation.give_back(s, a.id, w.id)

@@ -380,21 +380,11 @@ def describe_item_id(s: Session, region: str, route_id: str) -> int | None:
     return s.scalar(sa.select(Item.id).where(Item.region == region, Item.kind == "describe", Item.key == route_id))
 
 
-def has_describe_row(s: Session, region: str, route_id: str, worker_id: str) -> bool:
-    """Has the worker held (or done) the route's describe task? Then they have seen the route."""
-    iid = describe_item_id(s, region, route_id)
-    return iid is not None and s.scalar(sa.select(Assignment.id).where(
-        Assignment.item_id == iid, Assignment.worker_id == worker_id,
+def holds_or_did(s: Session, item_id: int, worker_id: str) -> bool:
+    """Has the worker held (or done) a slot of the item? Then they have seen what it shows."""
+    return s.scalar(sa.select(Assignment.id).where(
+        Assignment.item_id == item_id, Assignment.worker_id == worker_id,
         Assignment.status.in_(("leased", "submitted")))) is not None
-
-
-def keep_off_describing(s: Session, region: str, route_id: str, worker_id: str) -> bool:
-    """A follower has read the route's directions and seen its views: never let them describe it.
-
-    Returns True when an ``excluded`` row was added (the caller commits).
-    """
-    iid = describe_item_id(s, region, route_id)
-    return iid is not None and exclude_worker(s, iid, worker_id, kind="describe")
 
 
 def _exclude_describers(s: Session, item: Item, region: str, route_id: str, extra: list[str] = ()) -> int:

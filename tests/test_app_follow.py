@@ -131,29 +131,38 @@ def _describe_rows(app, worker: str) -> list[tuple[str, str]]:
         return sorted((k, st) for k, st in rows)
 
 
+def _next_describe(app, client, base: str) -> tuple[str, str] | None:
+    """Take the next describe task; return (route key, task path), or None when none is offered."""
+    r = client.get(f"{base}/next/describe")
+    if r.status_code != 303:
+        return None
+    with app.app_context():
+        s = db.session()
+        key = s.get(Assignment, r.headers["Location"].rsplit("/", 1)[-1]).item.key
+        s.rollback()
+    return key, r.headers["Location"]
+
+
+def _give_back_for_good(app, client, path: str, worker: str) -> None:
+    """Return the describe task at ``path``, and keep the worker off it, to walk the whole pool."""
+    html = client.get(path).get_data(as_text=True)
+    assert client.post(f"{path}/return", data={"csrf_token": csrf_of(html, "describe-form")}).status_code == 303
+    with app.app_context():
+        s = db.session()
+        importer.exclude_worker(s, s.get(Assignment, path.rsplit("/", 1)[-1]).item_id, f"selfhosted:{worker}",
+                                kind="describe")
+        s.commit()
+
+
 def test_a_follower_is_never_given_the_route_to_describe_afterwards(described):
     app, _ = described
     f = Follower(app, "reader")
     f.start()  # the instruction and the start view of ROUTE: the reader now knows the route
     assert _describe_rows(app, "reader") == [(ROUTE, "excluded")]
     seen = []
-    while True:
-        r = f.client.get(f"{f.base}/next/describe")
-        if r.status_code != 303:
-            break
-        aid = r.headers["Location"].rsplit("/", 1)[-1]
-        with app.app_context():
-            s = db.session()
-            a = s.get(Assignment, aid)
-            seen.append(a.item.key)
-            s.rollback()
-        assert f.client.post(f"{r.headers['Location']}/return",
-                             data={"csrf_token": csrf_of(f.client.get(r.headers["Location"]).get_data(as_text=True),
-                                                         "describe-form")}).status_code == 303
-        with app.app_context():  # keep them off the one just returned, to walk the whole pool
-            s = db.session()
-            importer.exclude_worker(s, s.get(Assignment, aid).item_id, "selfhosted:reader", kind="describe")
-            s.commit()
+    while (taken := _next_describe(app, f.client, f.base)) is not None:
+        seen.append(taken[0])
+        _give_back_for_good(app, f.client, taken[1], "reader")
     assert seen and ROUTE not in seen
 
 
@@ -162,17 +171,12 @@ def test_a_worker_holding_the_routes_describe_task_does_not_follow_it(described)
     client = app.test_client()
     base = qualified_worker(app, client, "holder")
     while True:  # take describe tasks until this worker holds ROUTE's
-        r = client.get(f"{base}/next/describe")
-        assert r.status_code == 303
-        if (ROUTE, "leased") in _describe_rows(app, "holder"):
+        taken = _next_describe(app, client, base)
+        assert taken is not None
+        if taken[0] == ROUTE:
             break
-        html = client.get(r.headers["Location"]).get_data(as_text=True)
-        client.post(f"{r.headers['Location']}/return", data={"csrf_token": csrf_of(html, "describe-form")})
-        with app.app_context():
-            s = db.session()
-            importer.exclude_worker(s, s.get(Assignment, r.headers["Location"].rsplit("/", 1)[-1]).item_id,
-                                    "selfhosted:holder", kind="describe")
-            s.commit()
+        _give_back_for_good(app, client, taken[1], "holder")
+    assert (ROUTE, "leased") in _describe_rows(app, "holder")
     r = client.get(f"{base}/follow/next")
     assert r.status_code == 200 and "no more directions to follow" in r.get_data(as_text=True)
 

@@ -180,24 +180,29 @@ def test_an_unclaimed_expired_lease_is_still_the_workers(sapp):
         assert s.get(Assignment, a.id, populate_existing=True).status == "open"
 
 
+def _post_at_once(app, path: str, form: dict, n: int = 6) -> list:
+    """Post ``form`` to ``path`` from ``n`` clients released together (double clicks, replays); return the replies."""
+    replies, start = [], threading.Barrier(n)
+
+    def post():
+        c = app.test_client()
+        start.wait()
+        replies.append(c.post(path, data=form))
+
+    threads = [threading.Thread(target=post) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return replies
+
+
 def test_concurrent_submits_store_exactly_one(sapp):
     client = sapp.test_client()
     base = arrive(client, "clicker")
     qualify_directly(sapp, "clicker")
     path, html = claim(client, base, "describe")
-    form = route_form(html)
-    codes, start = [], threading.Barrier(6)
-
-    def post():
-        c = sapp.test_client()
-        start.wait()
-        codes.append(c.post(path, data=form).status_code)
-
-    threads = [threading.Thread(target=post) for _ in range(6)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    codes = [r.status_code for r in _post_at_once(sapp, path, route_form(html))]
     assert codes == [303] * 6
     assert count(sapp, Submission) == 1
 
@@ -304,18 +309,7 @@ def test_a_double_clicked_ranking_answer_stores_once_and_takes_one_next_pair(sap
     qualify_directly(sapp, "doubler")
     path, html = claim(c, base, "rank")
     form = {"csrf_token": csrf_of(html, "rank-form"), "choice": "right"}
-    replies, start = [], threading.Barrier(6)
-
-    def post():
-        start.wait()
-        r = sapp.test_client().post(path, data=form)
-        replies.append((r.status_code, r.headers.get("Location", "")))
-
-    threads = [threading.Thread(target=post) for _ in range(6)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    replies = [(r.status_code, r.headers.get("Location", "")) for r in _post_at_once(sapp, path, form)]
     assert [code for code, _ in replies] == [303] * 6
     nexts = {loc.rsplit("/", 1)[-1] for _, loc in replies if "/task/" in loc}
     assert len(nexts) == 1  # whoever won handed out the next pair; the others were sent on
