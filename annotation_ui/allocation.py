@@ -171,18 +171,56 @@ def _dt_param(name: str):
     return sa.bindparam(name, type_=Assignment.__table__.c.leased_at.type)
 
 
+@dataclass(frozen=True)
+class Sampling:
+    """Which stored answers are put up for review: each worker's first ``first``, then one in ``every``, and all flagged.
+
+    The rule is applied in the statement that stores the answer, to the worker's
+    count of submissions as it is then (so two answers of one worker at once
+    cannot both take the same place in the count). ``every = 0``: none but the
+    first and the flagged.
+    """
+
+    first: int = 0
+    every: int = 0
+
+    @classmethod
+    def from_config(cls, cfg) -> Sampling:
+        return cls(first=int(cfg["REVIEW_SAMPLE_FIRST"]), every=max(1, int(cfg["REVIEW_SAMPLE_EVERY"])))
+
+
 # The ranking loop's statements, built once (Core, on the table: no ORM work per row).
 _A, _S, _W = Assignment.__table__, Submission.__table__, Worker.__table__
+# A blocked worker stores nothing, even with a lease still in hand.
+_NOT_BLOCKED = sa.select(_W.c.id).where(_W.c.id == sa.bindparam("p_worker"), _W.c.blocked.is_(False)).exists()
 _SUBMIT_UPDATE = (sa.update(_A).where(_A.c.id == sa.bindparam("p_aid"), _A.c.worker_id == sa.bindparam("p_worker"),
-                                      _A.c.status == "leased")
+                                      _A.c.kind == sa.bindparam("p_kind"), _A.c.status == "leased", _NOT_BLOCKED)
                   .values(status="submitted", submitted_at=_dt_param("p_now")))
-_SUBMIT_INSERT = sa.insert(_S).values(
-    assignment_id=sa.bindparam("p_aid"), item_id=sa.bindparam("p_item"), worker_id=sa.bindparam("p_worker"),
-    kind=sa.bindparam("p_kind"), platform=sa.bindparam("p_platform"), source=sa.bindparam("p_source"),
-    answer=sa.bindparam("p_answer", type_=_S.c.answer.type), started_at=_dt_param("p_started"),
-    submitted_at=_dt_param("p_now"), time_s=sa.bindparam("p_time_s"), keystrokes=sa.bindparam("p_keystrokes"),
-    paste_events=sa.bindparam("p_paste_events"), signals=sa.bindparam("p_signals", type_=_S.c.signals.type),
-    sampled=sa.bindparam("p_sampled"), review="pending").returning(_S.c.id)
+_SUBMIT_UPDATE_ITEM = _SUBMIT_UPDATE.returning(_A.c.item_id)
+_SUBMISSION_COLS = ["assignment_id", "item_id", "worker_id", "kind", "platform", "source", "answer", "started_at",
+                    "submitted_at", "time_s", "keystrokes", "paste_events", "signals", "sampled", "review"]
+
+
+def _submission_row(item_id) -> sa.Select:
+    """The submission's row, as a SELECT from the worker's row (its platform, source and count)."""
+    n = _W.c.n_submissions
+    every = sa.bindparam("p_every", type_=sa.Integer)
+    sampled = sa.or_(n < sa.bindparam("p_first", type_=sa.Integer),
+                     sa.case((every > 0, n % every == 0), else_=sa.false()),
+                     sa.bindparam("p_flagged", type_=sa.Boolean))
+
+    def p(name, col):
+        return sa.bindparam(name, type_=_S.c[col].type)
+
+    return sa.select(p("p_aid", "assignment_id"), item_id, p("p_worker", "worker_id"), p("p_kind", "kind"),
+                     _W.c.platform, _W.c.source, p("p_answer", "answer"), p("p_started", "started_at"),
+                     p("p_now", "submitted_at"), p("p_time_s", "time_s"), p("p_keystrokes", "keystrokes"),
+                     p("p_paste_events", "paste_events"), p("p_signals", "signals"), sampled,
+                     sa.literal("pending", _S.c.review.type)).where(_W.c.id == sa.bindparam("p_worker"))
+
+
+_SUBMIT_INSERT = (sa.insert(_S).from_select(_SUBMISSION_COLS, _submission_row(sa.bindparam("p_item", type_=sa.Integer)))
+                  .returning(_S.c.id))
 _COUNT_SUBMISSION = (sa.update(_W).where(_W.c.id == sa.bindparam("p_worker"))
                      .values(n_submissions=_W.c.n_submissions + 1))
 _HELD = (sa.select(_A.c.id).where(_A.c.worker_id == sa.bindparam("p_worker"), _A.c.kind == sa.bindparam("p_kind"),
@@ -192,29 +230,36 @@ _EXTEND_HELD = (sa.update(_A).where(_A.c.id == sa.bindparam("p_held"), _A.c.work
                 .values(lease_expires_at=_dt_param("p_expires")))
 
 
-def _submit_params(assignment: Assignment, worker: Worker, *, answer: dict, time_s: float, keystrokes: int | None,
-                   paste_events: int | None, signals: dict, sampled: bool, now: dt.datetime) -> dict:
-    return {"p_aid": assignment.id, "p_item": assignment.item_id, "p_worker": worker.id, "p_kind": assignment.kind,
-            "p_platform": worker.platform, "p_source": worker.source, "p_answer": answer,
+def _submit_params(assignment, worker_id: str, *, answer: dict, time_s: float, keystrokes: int | None,
+                   paste_events: int | None, signals: dict, sampling: Sampling, now: dt.datetime) -> dict:
+    """Bind an answer to the statements; ``assignment`` needs ``id``, ``kind`` and ``served_at`` or ``leased_at``."""
+    return {"p_aid": assignment.id, "p_worker": worker_id, "p_kind": assignment.kind, "p_answer": answer,
             "p_started": assignment.served_at or assignment.leased_at, "p_now": now, "p_time_s": float(time_s),
-            "p_keystrokes": keystrokes, "p_paste_events": paste_events, "p_signals": signals, "p_sampled": sampled}
+            "p_keystrokes": keystrokes, "p_paste_events": paste_events, "p_signals": signals,
+            "p_flagged": bool(signals.get("flagged")), "p_first": sampling.first, "p_every": sampling.every}
 
 
 def _store_answer(conn: sa.Connection, p: dict) -> int | None:
     """Mark the lease submitted and insert the answer; None when the lease is no longer the worker's."""
-    if conn.execute(_SUBMIT_UPDATE, p).rowcount != 1:
+    item_id = conn.execute(_SUBMIT_UPDATE_ITEM, p).scalar()
+    if item_id is None:
         return None
-    sid = conn.execute(_SUBMIT_INSERT, p).scalar_one()
+    sid = conn.execute(_SUBMIT_INSERT, {**p, "p_item": item_id}).scalar_one()
     conn.execute(_COUNT_SUBMISSION, p)
     return sid
 
 
-def submit(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, time_s: float,
-           keystrokes: int | None, paste_events: int | None, signals: dict, sampled: bool,
+def submit(s: Session, assignment, worker, *, answer: dict, time_s: float, keystrokes: int | None,
+           paste_events: int | None, signals: dict, sampling: Sampling = Sampling(),
            now: dt.datetime | None = None) -> SubmitResult:
-    """Store the answer exactly once; a replay returns ``duplicate``, a lost lease ``lost``."""
-    p = _submit_params(assignment, worker, answer=answer, time_s=time_s, keystrokes=keystrokes,
-                       paste_events=paste_events, signals=signals, sampled=sampled, now=now or utcnow())
+    """Store the answer exactly once; a replay returns ``duplicate``, a lost lease ``lost``.
+
+    ``assignment`` is the lease (``id``, ``kind``, ``served_at`` or ``leased_at``),
+    ``worker`` its holder (``id``). Whether the answer goes to review follows
+    ``sampling`` and ``signals["flagged"]``.
+    """
+    p = _submit_params(assignment, worker.id, answer=answer, time_s=time_s, keystrokes=keystrokes,
+                       paste_events=paste_events, signals=signals, sampling=sampling, now=now or utcnow())
     begin_write(s)
     try:
         sid = _store_answer(s.connection(), p)
@@ -228,9 +273,10 @@ def submit(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, 
         return _after_miss(s, assignment.id, worker.id)
 
 
-def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answer: dict, time_s: float,
-                     keystrokes: int | None, paste_events: int | None, signals: dict, sampled: bool, lease_s: int,
-                     external_assignment_id: str | None = None, external_task_id: str | None = None,
+def submit_and_claim(s: Session, assignment, worker, *, answer: dict, time_s: float,
+                     keystrokes: int | None, paste_events: int | None, signals: dict, lease_s: int,
+                     sampling: Sampling = Sampling(), external_assignment_id: str | None = None,
+                     external_task_id: str | None = None,
                      now: dt.datetime | None = None) -> tuple[SubmitResult, str | None]:
     """Store the answer and lease the worker's next assignment of the same kind, in one write transaction.
 
@@ -240,8 +286,8 @@ def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answ
     the next assignment's id (None when the answer was not stored or nothing is left).
     """
     now = now or utcnow()
-    p = _submit_params(assignment, worker, answer=answer, time_s=time_s, keystrokes=keystrokes,
-                       paste_events=paste_events, signals=signals, sampled=sampled, now=now)
+    p = _submit_params(assignment, worker.id, answer=answer, time_s=time_s, keystrokes=keystrokes,
+                       paste_events=paste_events, signals=signals, sampling=sampling, now=now)
     p.update(p_batch=None, p_expires=now + dt.timedelta(seconds=lease_s), p_ext_a=external_assignment_id,
              p_ext_t=external_task_id)
     write = _write_pg if s.get_bind().dialect.name == "postgresql" else _write_in_transaction
@@ -252,7 +298,7 @@ def submit_and_claim(s: Session, assignment: Assignment, worker: Worker, *, answ
         # answer): nothing was written. Take the two steps apart; each resolves its race.
         s.rollback()
         stored = submit(s, assignment, worker, answer=answer, time_s=time_s, keystrokes=keystrokes,
-                        paste_events=paste_events, signals=signals, sampled=sampled, now=now)
+                        paste_events=paste_events, signals=signals, sampling=sampling, now=now)
         if stored.status != "stored":
             return stored, None
         sid, nxt = stored.submission_id, None
@@ -313,14 +359,8 @@ def _pg_submit_and_claim_statement():
     The result is one row: the submission id (NULL when the lease was no longer
     the worker's) and the next assignment (NULL when none was taken).
     """
-    sub = _SUBMIT_UPDATE.returning(_A.c.id).cte("sub")
-    cols = ["assignment_id", "item_id", "worker_id", "kind", "platform", "source", "answer", "started_at",
-            "submitted_at", "time_s", "keystrokes", "paste_events", "signals", "sampled", "review"]
-    params = ["p_aid", "p_item", "p_worker", "p_kind", "p_platform", "p_source", "p_answer", "p_started", "p_now",
-              "p_time_s", "p_keystrokes", "p_paste_events", "p_signals", "p_sampled"]
-    values = [sa.bindparam(name, type_=_S.c[col].type) for name, col in zip(params, cols)]
-    values.append(sa.literal("pending", _S.c.review.type))
-    ins = (sa.insert(_S).from_select(cols, sa.select(*values).select_from(sub))
+    sub = _SUBMIT_UPDATE.returning(_A.c.id, _A.c.item_id).cte("sub")
+    ins = (sa.insert(_S).from_select(_SUBMISSION_COLS, _submission_row(sub.c.item_id).select_from(sub.join(_W, _W.c.id == sa.bindparam("p_worker"))))
            .returning(_S.c.id).cte("ins"))
     stored = sa.select(ins.c.id).exists()
     counted = (sa.update(_W).where(_W.c.id == sa.bindparam("p_worker"), stored)

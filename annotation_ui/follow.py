@@ -461,12 +461,8 @@ def _finish(a: Assignment, walk: Walk, stopped_by: str, *, client_ts: int | None
                                      fast_s=float(cfg["FAST_FOLLOW_S"]), fast_step_s=float(cfg["FAST_FOLLOW_STEP_S"]),
                                      restarts=restarts, view_drags=answer["view_drags"])
     signals["success"] = bool(metrics.get("success"))
-    w = g.worker
-    n_done = w.n_submissions or 0
-    every = max(1, int(cfg["REVIEW_SAMPLE_EVERY"]))
-    sampled = bool(n_done < int(cfg["REVIEW_SAMPLE_FIRST"]) or n_done % every == 0 or signals.get("flagged"))
-    res = allocation.submit(s, a, w, answer=answer, time_s=time_s, keystrokes=None, paste_events=None,
-                            signals=signals, sampled=sampled, now=now)
+    res = allocation.submit(s, a, g.worker, answer=answer, time_s=time_s, keystrokes=None, paste_events=None,
+                            signals=signals, sampling=allocation.Sampling.from_config(cfg), now=now)
     if res.status == "lost":
         return _step_error(_LOST, 409)
     if res.status == "stored":

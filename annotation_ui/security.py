@@ -63,12 +63,13 @@ def read_ticket(ticket: str) -> dict[str, Any] | None:
     return data
 
 
-def csrf_token(purpose: str, bound_to: str, worker: str) -> str:
-    return _ser(CSRF_SALT).dumps({"p": purpose, "b": bound_to, "w": worker})
+def csrf_token(purpose: str, bound_to: str, worker: str, **carried: Any) -> str:
+    """Sign a token for this purpose, object and worker; ``carried`` values travel signed inside it."""
+    return _ser(CSRF_SALT).dumps({**carried, "p": purpose, "b": bound_to, "w": worker})
 
 
-def check_csrf(token: str | None, purpose: str, bound_to: str, worker: str) -> None:
-    """Raise ``CSRFError`` unless ``token`` was made for exactly this purpose, object and worker."""
+def check_csrf(token: str | None, purpose: str, bound_to: str, worker: str) -> dict[str, Any]:
+    """Return the token's data, or raise ``CSRFError`` unless it was made for exactly this purpose, object and worker."""
     if not token or len(token) > 1024:
         raise CSRFError("missing")
     try:
@@ -78,6 +79,7 @@ def check_csrf(token: str | None, purpose: str, bound_to: str, worker: str) -> N
     want = {"p": purpose, "b": bound_to, "w": worker}
     if not isinstance(data, dict) or any(not hmac.compare_digest(str(data.get(k, "")), v) for k, v in want.items()):
         raise CSRFError("mismatch")
+    return data
 
 
 # -- admin --------------------------------------------------------------------------

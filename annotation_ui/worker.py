@@ -117,10 +117,14 @@ def _load_worker():
         abort(403, description="This link has expired or is not valid. Please open the task again from your "
                                "invitation or from the crowd platform.")
     task_page = request.endpoint == "worker.task"
+    aid = (request.view_args or {}).get("aid") if task_page else None
+    if task_page and request.method == "POST" and data.get("p") != "mturk" and isinstance(aid, str) and len(aid) <= 32:
+        stored = _rank_answer_at_once(data, aid)
+        if stored is not None:
+            return stored  # the view is skipped: the answer is in and the next pair leased
     # The task page and its post read in autocommit on PostgreSQL (see ``db.reading``);
     # a write still gets a transaction of its own from ``db.begin_write``.
     conn = db.reading(db.session()) if task_page else db.session().connection()
-    aid = (request.view_args or {}).get("aid") if task_page else None
     if isinstance(aid, str) and len(aid) <= 32:
         # The task page and its post: the worker and the task in one round trip.
         row = conn.execute(_WORKER_AND_TASK, {"wid": data["w"], "aid": aid}).mappings().first()
@@ -135,6 +139,63 @@ def _load_worker():
     g.ticket_data = data
     g.worker = worker
     return None
+
+
+_EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc)
+_US = dt.timedelta(microseconds=1)
+
+
+def _rank_token(a) -> str:
+    """The ranking page's CSRF token; it also carries, signed, what storing the answer needs of the task.
+
+    That is which image was served on the left (``l``) and when the task was first
+    served (``s``, microseconds since the epoch), so ``_rank_answer_at_once`` can
+    store the answer without reading the task first.
+    """
+    started = a.served_at or a.leased_at
+    carried = {"l": _served_left(a), "s": (started - _EPOCH) // _US} if started is not None else {}
+    return security.csrf_token("task", a.id, g.worker.id, **carried)
+
+
+def _rank_answer_at_once(ticket: dict, aid: str):
+    """Store a ranking answer and lease the next pair with no read first; None to take the full path.
+
+    The ranking loop's post, on PostgreSQL one round trip: the page's signed token
+    (``_rank_token``) carries what the answer needs of the task, and the statement
+    itself checks what the read would have: that this is the worker's live lease of
+    a ranking task, and that the worker is not blocked. Anything else (a bad
+    choice, a token without those values, a lease that is gone, a replay) returns
+    None with nothing written, and the full path reads, checks and explains.
+    """
+    choice = request.form.get("choice")
+    if choice not in ("left", "right", "tie"):
+        return None
+    try:
+        tok = security.check_csrf(request.form.get("csrf_token"), "task", aid, ticket["w"])
+    except security.CSRFError:
+        return None
+    left, started_us = tok.get("l"), tok.get("s")
+    if left not in ("a", "b") or not isinstance(started_us, int):
+        return None
+    cfg = current_app.config
+    now = utcnow()
+    started = _EPOCH + started_us * _US
+    time_s = max(0.0, (now - started).total_seconds())
+    answer = _rank_answer(choice, left)
+    signals = quality.signals_for("rank", time_s=time_s, keystrokes=None, paste_events=None, answer=answer,
+                                  patterns=(), fast_s=float(cfg["FAST_RANK_S"]))
+    lease = TaskRow(id=aid, kind="rank", served_at=started, leased_at=started)
+    res, next_id = allocation.submit_and_claim(
+        db.session(), lease, WorkerRow(id=ticket["w"]), answer=answer, time_s=time_s, keystrokes=None,
+        paste_events=None, signals=signals, sampling=allocation.Sampling.from_config(cfg), now=now,
+        lease_s=_lease_s("rank"), external_assignment_id=ticket.get("ea"), external_task_id=ticket.get("et"))
+    return _to_next_pair(next_id) if res.status == "stored" else None
+
+
+def _to_next_pair(next_id: str | None):
+    if next_id is not None:
+        return redirect(url_for("worker.task", aid=next_id), 303)
+    return redirect(url_for("worker.next_task", kind="rank"), 303)  # says that nothing is left
 
 
 def _not_blocked():
@@ -407,13 +468,13 @@ def _lost_post(aid: str, a=None):
 
 
 def _render_task(a: Assignment, *, values=None, errors=None, error=None, status=200):
-    csrf = security.csrf_token("task", a.id, g.worker.id)
     action = url_for("worker.task", aid=a.id)
     if a.kind == "rank":
+        csrf = _rank_token(a)
         return render_template("worker/rank.html", item=a.item, p=a.item.payload, mode="task", form_action=action,
                                csrf=csrf, error=error, assignment=a), status
-    return _render_describe(a.item, mode="task", form_action=action, csrf=csrf, values=values, errors=errors,
-                            error=error, assignment=a, status=status)
+    return _render_describe(a.item, mode="task", form_action=action, csrf=security.csrf_token("task", a.id, g.worker.id),
+                            values=values, errors=errors, error=error, assignment=a, status=status)
 
 
 def _render_describe(item: Item, *, mode: str, form_action, csrf, values=None, errors=None, error=None,
@@ -451,11 +512,12 @@ def _submit_rank(a: Assignment):
     choice = request.form.get("choice")
     if choice not in ("left", "right", "tie"):
         return _render_task(a, error="Please choose the left image, the right image, or 'equally good'.", status=422)
-    left = _served_left(a)
-    winner = _winner(choice, left)
-    answer = {"winner": winner, "choice": choice, "served_left": left,
-              "client_ms": _int(request.form.get("client_ms"), None, hi=86_400_000)}
-    return _store(a, answer, keystrokes=None, paste_events=None)
+    return _store(a, _rank_answer(choice, _served_left(a)), keystrokes=None, paste_events=None)
+
+
+def _rank_answer(choice: str, served_left: str) -> dict:
+    return {"winner": _winner(choice, served_left), "choice": choice, "served_left": served_left,
+            "client_ms": _int(request.form.get("client_ms"), None, hi=86_400_000)}
 
 
 def _describe_fields(n: int) -> list[tuple[str, str, str]]:
@@ -512,9 +574,7 @@ def _store(a: Assignment, answer: dict, *, keystrokes, paste_events, values=None
     fast = float(cfg["FAST_RANK_S"] if a.kind == "rank" else cfg["FAST_DESCRIBE_S"])
     signals = quality.signals_for(a.kind, time_s=time_s, keystrokes=keystrokes, paste_events=paste_events,
                                   answer=answer, patterns=_street_patterns(a.item.region), fast_s=fast)
-    n = w.n_submissions or 0
-    every = max(1, int(cfg["REVIEW_SAMPLE_EVERY"]))
-    sampled = bool(n < int(cfg["REVIEW_SAMPLE_FIRST"]) or n % every == 0 or signals.get("flagged"))
+    sampling = allocation.Sampling.from_config(cfg)
     next_id = None
     if a.kind == "rank" and g.ticket_data.get("p") != "mturk":
         # The loop goes on to the next pair at once: take it in the answer's transaction
@@ -522,11 +582,11 @@ def _store(a: Assignment, answer: dict, *, keystrokes, paste_events, values=None
         t = g.ticket_data
         res, next_id = allocation.submit_and_claim(
             s, a, w, answer=answer, time_s=time_s, keystrokes=keystrokes, paste_events=paste_events, signals=signals,
-            sampled=sampled, now=now, lease_s=_lease_s(a.kind), external_assignment_id=t.get("ea"),
+            sampling=sampling, now=now, lease_s=_lease_s(a.kind), external_assignment_id=t.get("ea"),
             external_task_id=t.get("et"))
     else:
         res = allocation.submit(s, a, w, answer=answer, time_s=time_s, keystrokes=keystrokes,
-                                paste_events=paste_events, signals=signals, sampled=sampled, now=now)
+                                paste_events=paste_events, signals=signals, sampling=sampling, now=now)
     if res.status == "lost":
         msg = ("Your time for this task ran out and it was given to another worker, so this answer could not be "
                "saved. Your text is still below; copy it if you want to keep it.")
@@ -537,9 +597,7 @@ def _store(a: Assignment, answer: dict, *, keystrokes, paste_events, values=None
     if g.ticket_data.get("p") == "mturk":
         return _handoff(a.id)
     if a.kind == "rank":
-        if next_id is not None:
-            return redirect(url_for("worker.task", aid=next_id), 303)
-        return redirect(url_for("worker.next_task", kind="rank"), 303)  # says that nothing is left
+        return _to_next_pair(next_id)
     return redirect(url_for("worker.home", done="describe", draft=a.id), 303)
 
 

@@ -139,7 +139,7 @@ def test_a_worker_gets_each_item_once(sapp):
                 break
             seen.append(a.item_id)
             allocation.submit(s, a, w, answer={"winner": "a"}, time_s=1, keystrokes=None, paste_events=None,
-                              signals={}, sampled=False)
+                              signals={})
         assert len(seen) == len(set(seen)) == 6
 
 
@@ -157,14 +157,13 @@ def test_expired_lease_returns_to_the_pool_and_the_old_holder_loses_it(sapp):
         assert allocation.claim(s, w2.id, "rank", lease_s=60, now=past + dt.timedelta(seconds=30)) is None
         a2 = allocation.claim(s, w2.id, "rank", lease_s=60)  # an hour later: the lease ran out
         assert a2.id == keep and a2.worker_id == w2.id
-        assert allocation.submit(s, a1, w1, answer={}, time_s=1, keystrokes=None, paste_events=None, signals={},
-                                 sampled=False).status == "lost"
+        assert allocation.submit(s, a1, w1, answer={}, time_s=1, keystrokes=None, paste_events=None, signals={}).status == "lost"
         assert not allocation.give_back(s, keep, w1.id)
         r = allocation.submit(s, a2, w2, answer={"winner": "b"}, time_s=1, keystrokes=None, paste_events=None,
-                              signals={}, sampled=False)
+                              signals={})
         assert r.status == "stored"
         again = allocation.submit(s, a2, w2, answer={"winner": "b"}, time_s=1, keystrokes=None, paste_events=None,
-                                  signals={}, sampled=False)
+                                  signals={})
         assert again.status == "duplicate" and again.submission_id == r.submission_id
     assert count(sapp, Submission) == 1
 
@@ -406,3 +405,79 @@ def test_the_held_lease_lookup_uses_the_worker_status_index(sapp):
             conn.exec_driver_sql("SET enable_seqscan = off")  # a tiny test table would be scanned whole
             plan = " ".join(r[0] for r in conn.exec_driver_sql("EXPLAIN " + q))
     assert "ix_assignments_worker_status" in plan, plan
+
+
+def _statements_during(sapp, fn) -> list[str]:
+    """Run ``fn`` and return the SQL statements the app sent meanwhile."""
+    seen: list[str] = []
+
+    def log(conn, cursor, statement, parameters, context, executemany):
+        seen.append(" ".join(statement.split()))
+
+    engine = sapp.extensions["t2n_db"]["engine"]
+    sa.event.listen(engine, "before_cursor_execute", log)
+    try:
+        fn()
+    finally:
+        sa.event.remove(engine, "before_cursor_execute", log)
+    return seen
+
+
+def test_a_ranking_answer_is_stored_without_reading_the_task_first(sapp):
+    """The page's signed token carries what the answer needs; the store's own conditions do the checks."""
+    c = sapp.test_client()
+    base = arrive(c, "quick")
+    qualify_directly(sapp, "quick")
+    path, html = claim(c, base, "rank")
+    with sapp.app_context():
+        a = db.session().get(Assignment, path.rsplit("/", 1)[-1])
+        left, served_at, item_id = a.item.payload.get("left", "a"), a.served_at, a.item_id
+    replies = []
+    sent = _statements_during(sapp, lambda: replies.append(
+        c.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "left"})))
+    assert replies[0].status_code == 303 and "/task/" in replies[0].headers["Location"]
+    writes = [q for q in sent if q.split()[0] in ("INSERT", "UPDATE", "WITH")]
+    assert sent and not sent[0].startswith("SELECT"), sent[:1]  # no read before the write
+    if sapp.extensions["t2n_db"]["engine"].dialect.name == "postgresql":
+        assert len(sent) == 1 and sent[0].startswith("WITH")  # one round trip
+    else:
+        assert len(writes) >= 3
+    with sapp.app_context():
+        sub = db.session().scalar(sa.select(Submission).where(Submission.assignment_id == a.id))
+        assert sub.item_id == item_id and sub.kind == "rank" and sub.platform == "selfhosted"
+        assert sub.source == "human" and sub.started_at == served_at and sub.sampled  # a worker's first is sampled
+        assert sub.answer["served_left"] == left and sub.answer["winner"] == left and sub.answer["choice"] == "left"
+        assert sub.signals["time_s"] == pytest.approx(sub.time_s, abs=0.01)
+
+
+def test_a_blocked_worker_stores_nothing_with_a_lease_still_in_hand(sapp):
+    c = sapp.test_client()
+    base = arrive(c, "blocked")
+    qualify_directly(sapp, "blocked")
+    path, html = claim(c, base, "rank")
+    with sapp.app_context():
+        s = db.session()
+        s.execute(sa.update(Worker).where(Worker.id == "selfhosted:blocked").values(blocked=True))
+        s.commit()
+    r = c.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "right"})
+    assert r.status_code == 403
+    assert count(sapp, Submission) == 0
+
+
+def test_a_task_token_without_the_pages_values_takes_the_full_path(sapp):
+    """The home page's "return" token is a plain task token; posted as an answer it is still checked and stored."""
+    from annotation_ui import security
+
+    c = sapp.test_client()
+    base = arrive(c, "plain")
+    qualify_directly(sapp, "plain")
+    path, _ = claim(c, base, "rank")
+    aid = path.rsplit("/", 1)[-1]
+    with sapp.test_request_context():
+        plain = security.csrf_token("task", aid, "selfhosted:plain")
+        other = security.csrf_token("task", aid, "selfhosted:someone-else", l="a", s=0)
+    assert c.post(path, data={"csrf_token": other, "choice": "left"}).status_code == 400
+    assert count(sapp, Submission) == 0
+    r = c.post(path, data={"csrf_token": plain, "choice": "tie"})
+    assert r.status_code == 303 and "/task/" in r.headers["Location"]
+    assert count(sapp, Submission) == 1
