@@ -8,6 +8,8 @@
   made first from the stored descriptions (``FOLLOW_FROM_REVIEW``) or, with ``--release DIR``,
   from a release's instructions (``--split``, ``--level``).
 - ``export --out DIR [--region NAME]``.
+- ``recount-followers [--region NAME]``: redo every description's "followers failed" flag
+  (after a change of ``FOLLOW_FLAG_MIN_FOLLOWERS``).
 - ``invite WORKER_ID...``: print self-hosted invite links.
 - ``reconcile --platform prolific|mturk [--task ID...]``: check stored answers against the
   platform's submissions and flag those that do not hold up (``annotation_ui.reconcile``).
@@ -141,6 +143,23 @@ def register(app) -> None:
         finally:
             s.close()
         click.echo(f"Added {n:,} gold pairs.")
+
+    @app.cli.command("recount-followers")
+    @click.option("--region", default=None, help="only this region's follow items")
+    def recount_cmd(region):
+        """Recount every description's followers and redo its "followers failed" flag.
+
+        A stored or rejected walk recounts its own description at once; run this
+        after changing FOLLOW_FLAG_MIN_FOLLOWERS, so every description is judged by it.
+        """
+        from .follow import recount_all_followers
+
+        s = _session()
+        try:
+            n, failed = recount_all_followers(s, region=region)
+        finally:
+            s.close()
+        click.echo(f"Recounted the followers of {n:,} descriptions; {failed:,} flagged as mostly failed.")
 
     @app.cli.command("export")
     @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))

@@ -504,6 +504,20 @@ def update_followers(s, item_id: int) -> dict | None:
     return verdict
 
 
+def recount_all_followers(s, *, region: str | None = None) -> tuple[int, int]:
+    """Recount the followers of every follow item's description; return (descriptions, flagged as failed)."""
+    q = sa.select(Item.id).where(Item.kind == "follow").order_by(Item.id)
+    if region:
+        q = q.where(Item.region == region)
+    n = failed = 0
+    for item_id in list(s.scalars(q)):
+        verdict = update_followers(s, item_id)
+        if verdict is not None:
+            n += 1
+            failed += int(bool(verdict["failed"]))
+    return n, failed
+
+
 # -- for the other pages -----------------------------------------------------------------
 def home_offer(s, w, now) -> dict | None:
     """The follow task's card on the worker's home page (None while no follow task was ever published)."""
@@ -558,13 +572,14 @@ def dashboard_follow(s) -> dict:
     """The dashboard's follow figures: the Human row (rejected walks left out) and the flagged descriptions."""
     from .navigation import human_row
 
-    rows = s.execute(sa.select(Submission.source, Submission.answer, Item.payload)
+    # Only the JSON members it needs: a walk's answer carries its whole trajectory and
+    # every step, which the database need not send for each of thousands of walks.
+    rows = s.execute(sa.select(Submission.source, Submission.answer["metrics"], Item.payload["level"])
                      .join(Item, Item.id == Submission.item_id)
                      .where(Submission.kind == "follow", Submission.review != "rejected")).all()
-    results = [{"source": src, "level": (p or {}).get("level"), "metrics": (ans or {}).get("metrics")}
-               for src, ans, p in rows]
-    failed = sum(1 for sig in s.scalars(sa.select(Submission.signals).where(Submission.kind == "describe"))
-                 if (sig or {}).get("followers_failed"))
+    results = [{"source": src, "level": level, "metrics": metrics} for src, metrics, level in rows]
+    failed = sum(1 for f in s.scalars(sa.select(Submission.signals["followers_failed"])
+                                      .where(Submission.kind == "describe")) if f)
     return {"human_row": human_row(results), "followers_failed": failed,
             "budget_pct": round(100 * float(current_app.config["FOLLOW_BUDGET"])),
             "success_m": float(current_app.config["FOLLOW_SUCCESS_M"])}

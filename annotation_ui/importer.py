@@ -299,6 +299,11 @@ def publish(s: Session, *, region: str, kind: str, workers_per_item: int, reward
                          "slot": start + k, "status": "open", "lease_count": 0})
     if rows:
         s.execute(sa.insert(Assignment), rows)
+        if s.get_bind().dialect.name == "postgresql":
+            # Planner statistics for the new rows now, not at autovacuum's next round: the
+            # ranking loop's statements are prepared (and their generic plans chosen) on the
+            # first answers, which come at once after a publish.
+            s.execute(sa.text("ANALYZE items, assignments"))
     log.info("Published %s slots of %s items (%s, %s workers per item).", f"{len(rows):,}", f"{len(counts):,}", kind, workers_per_item)
     return batch, len(rows)
 

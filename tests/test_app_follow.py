@@ -347,6 +347,29 @@ def test_failing_followers_flag_the_description_for_review(described):
     assert "did not reach the goal" in walk and 'class="walk-fig"' in walk
 
 
+def test_recount_followers_applies_a_changed_threshold_to_every_description(described):
+    """Walks recount their description as they are stored; ``recount-followers`` redoes them all after a change."""
+    app, sid = described
+    f = Follower(app, "lost-one")
+    f.start()
+    f.act(0)
+    f.act(8)  # does not reach the goal
+    with app.app_context():
+        s = db.session()
+        assert s.get(Submission, sid).signals["followers"] == {"n": 1, "success": 0, "failed": False}  # 1 < 2
+        s.rollback()
+    app.config["FOLLOW_FLAG_MIN_FOLLOWERS"] = 1
+    r = app.test_cli_runner().invoke(args=["recount-followers"])
+    assert r.exit_code == 0, r.output
+    assert "Recounted the followers of 1 descriptions; 1 flagged as mostly failed." in r.output
+    with app.app_context():
+        s = db.session()
+        desc = s.get(Submission, sid)
+        assert desc.signals["followers"] == {"n": 1, "success": 0, "failed": True}
+        assert desc.signals["followers_failed"] and desc.signals["flagged"] and desc.sampled
+        s.rollback()
+
+
 def test_export_writes_follows_and_the_human_row(described, tmp_path):
     app, sid = described
     f = Follower(app, "walker")
@@ -410,6 +433,16 @@ def test_a_walk_is_stored_once_on_each_database(kind, tmp_path):
         assert f.post(8, step_no=1).get_json()["done"]
         sub = f.submission()
         assert sub.answer["trajectory"] == [node_id(0, 0), node_id(0, 1)] and len(f.steps()) == 2
+        from annotation_ui.follow import dashboard_follow
+
+        with app.test_request_context():  # the dashboard reads only the JSON members it shows
+            fig = dashboard_follow(db.session())
+            db.session().rollback()
+        rows = {(r["source"], r["level"]): r for r in fig["human_row"]}
+        level = str(sub.item.payload.get("level") or "?")
+        assert rows[("human", level)]["n"] == rows[("human", "all")]["n"] == 1
+        assert rows[("human", "all")]["spl"] == pytest.approx(sub.answer["metrics"]["spl"])
+        assert fig["followers_failed"] == 0
     finally:
         app.extensions["t2n_db"]["engine"].dispose()
 
