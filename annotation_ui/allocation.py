@@ -30,9 +30,14 @@ class SubmitResult:
     submission_id: int | None = None
 
 
+# The statuses as SQL literals, not bound parameters: only then may the planner use the
+# partial indexes ix_assignments_open and ix_assignments_lapsing (migration 0005).
+_OPEN, _LEASED = sa.literal_column("'open'"), sa.literal_column("'leased'")
+
+
 def _available(now: dt.datetime):
-    return sa.or_(Assignment.status == "open",
-                  sa.and_(Assignment.status == "leased", Assignment.lease_expires_at < now))
+    return sa.or_(Assignment.status == _OPEN,
+                  sa.and_(Assignment.status == _LEASED, Assignment.lease_expires_at < now))
 
 
 def active_lease(s: Session, worker_id: str, kind: str, now: dt.datetime | None = None) -> Assignment | None:
@@ -97,9 +102,9 @@ def _claim_statement(open_slots: bool, with_batch: bool):
     if with_batch:
         q = q.where(a2.batch_id == sa.bindparam("p_batch"))
     if open_slots:
-        q = q.where(a2.status == "open").order_by(a2.slot, a2.item_id)
+        q = q.where(a2.status == _OPEN).order_by(a2.slot, a2.item_id)
     else:
-        q = q.where(a2.status == "leased", a2.lease_expires_at < now).order_by(a2.lease_expires_at)
+        q = q.where(a2.status == _LEASED, a2.lease_expires_at < now).order_by(a2.lease_expires_at)
     pick = q.limit(1).with_for_update(of=a2, skip_locked=True).scalar_subquery()
     return (sa.update(Assignment)
             .where(Assignment.id == pick, _available(now))
@@ -431,7 +436,7 @@ def _remaining_statements() -> dict:
     now = _dt_param("p_now")
 
     def open_or_lapsed(a):
-        return sa.or_(a.status == "open", sa.and_(a.status == "leased", a.lease_expires_at < now))
+        return sa.or_(a.status == _OPEN, sa.and_(a.status == _LEASED, a.lease_expires_at < now))
 
     available = (sa.select(sa.func.count(sa.distinct(Assignment.item_id))).join(Batch, Batch.id == Assignment.batch_id)
                  .where(Assignment.kind == sa.bindparam("p_kind"), open_or_lapsed(Assignment), Batch.active.is_(True)))

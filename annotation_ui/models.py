@@ -107,9 +107,13 @@ class Assignment(Base):
         sa.UniqueConstraint("item_id", "slot", name="uq_assignments_item_slot"),
         # A worker never holds two slots of the same item (NULLs do not collide).
         sa.UniqueConstraint("item_id", "worker_id", name="uq_assignments_item_worker"),
-        # Walks open slots in hand-out order, so a claim reads a few rows, not the table;
-        # leased slots (few: one per active worker) are found through it too.
-        sa.Index("ix_assignments_open_order", "kind", "status", "slot", "item_id"),
+        # The open slots in hand-out order, so a claim reads a few rows, not the table, and
+        # the leased ones by expiry (migration 0005). Partial: an answer's status changes
+        # write no entries here that no claim reads. Queries name the status as a literal.
+        sa.Index("ix_assignments_open", "kind", "slot", "item_id",
+                 postgresql_where=sa.text("status = 'open'"), sqlite_where=sa.text("status = 'open'")),
+        sa.Index("ix_assignments_lapsing", "kind", "lease_expires_at",
+                 postgresql_where=sa.text("status = 'leased'"), sqlite_where=sa.text("status = 'leased'")),
         # A worker's assignments by status (migration 0004): the leases they hold are found
         # without walking every lease handed out lately, which PostgreSQL keeps as dead
         # index entries until a vacuum. Its prefix serves the lookups by worker alone.

@@ -39,9 +39,9 @@ def test_migrations_create_every_table_at_head(sapp):
     names = set(sa.inspect(eng).get_table_names())
     assert {"regions", "batches", "items", "workers", "assignments", "submissions", "qualification_attempts",
             "payments", "follow_steps", "alembic_version"} <= names
-    assert db.current_revision(eng) == "0004"
+    assert db.current_revision(eng) == "0005"
     db.upgrade(eng)  # a second upgrade is a no-op
-    assert db.current_revision(eng) == "0004"
+    assert db.current_revision(eng) == "0005"
 
 
 def test_models_match_the_migrations_and_downgrade_works(sapp):
@@ -58,7 +58,7 @@ def test_models_match_the_migrations_and_downgrade_works(sapp):
     command.downgrade(cfg, "0001")
     assert db.current_revision(eng) == "0001"
     command.upgrade(cfg, "head")
-    assert db.current_revision(eng) == "0004"
+    assert db.current_revision(eng) == "0005"
 
 
 def test_sqlite_runs_in_wal_mode_with_busy_timeout(app):
@@ -395,16 +395,39 @@ def test_an_idle_pooled_connection_the_server_dropped_is_replaced(tmp_path, monk
 
 def test_the_held_lease_lookup_uses_the_worker_status_index(sapp):
     """"Does this worker hold a lease?" reads this worker's rows, not every lease of the kind."""
-    eng = sapp.extensions["t2n_db"]["engine"]
     q = ("SELECT id FROM assignments WHERE worker_id = 'selfhosted:x' AND kind = 'rank' AND status = 'leased' "
          "ORDER BY leased_at DESC LIMIT 1")
+    plan = _plan(sapp.extensions["t2n_db"]["engine"], q)
+    assert "ix_assignments_worker_status" in plan, plan
+
+
+def _plan(eng, q: str) -> str:
     with eng.connect() as conn:
         if eng.dialect.name == "sqlite":
-            plan = " ".join(str(r[-1]) for r in conn.exec_driver_sql("EXPLAIN QUERY PLAN " + q))
-        else:
-            conn.exec_driver_sql("SET enable_seqscan = off")  # a tiny test table would be scanned whole
-            plan = " ".join(r[0] for r in conn.exec_driver_sql("EXPLAIN " + q))
-    assert "ix_assignments_worker_status" in plan, plan
+            return " ".join(str(r[-1]) for r in conn.exec_driver_sql("EXPLAIN QUERY PLAN " + q))
+        conn.exec_driver_sql("SET enable_seqscan = off")  # a tiny test table would be scanned whole
+        return " ".join(r[0] for r in conn.exec_driver_sql("EXPLAIN " + q))
+
+
+def test_claims_walk_the_partial_pool_indexes(sapp):
+    """Open slots and lapsing leases each have a partial index, and the claims name the status as a literal."""
+    eng = sapp.extensions["t2n_db"]["engine"]
+    plan = _plan(eng, "SELECT id FROM assignments WHERE kind = 'rank' AND status = 'open' ORDER BY slot, item_id LIMIT 1")
+    assert "ix_assignments_open" in plan, plan
+    plan = _plan(eng, "SELECT id FROM assignments WHERE kind = 'rank' AND status = 'leased' "
+                      "AND lease_expires_at < '2026-01-01' ORDER BY lease_expires_at LIMIT 1")
+    assert "ix_assignments_lapsing" in plan, plan
+    for open_slots, literal in ((True, "status = 'open'"), (False, "status = 'leased'")):
+        sql = str(allocation._claim_statement(open_slots, False).compile(dialect=eng.dialect))
+        assert literal in sql  # a bound parameter would not match the partial index in a generic plan
+    with sapp.app_context():  # only open slots are in the open index: claiming takes them out
+        s = db.session()
+        _worker(s, "idx")
+        a = allocation.claim(s, "selfhosted:idx", "rank", lease_s=60)
+        n_rank = s.scalar(sa.select(sa.func.count()).select_from(Assignment).where(Assignment.kind == "rank"))
+        n_open = s.scalar(sa.text("SELECT count(*) FROM assignments WHERE kind = 'rank' AND status = 'open'"))
+        assert a is not None and n_open == n_rank - 1
+        s.rollback()
 
 
 def _statements_during(sapp, fn) -> list[str]:
