@@ -181,10 +181,23 @@ def _trim_route(payload: dict, n_sub: int) -> dict:
     return out
 
 
-def _upsert_item(s: Session, region: str, kind: str, key: str, payload: dict, gold: str | None = None) -> Item:
-    item = s.scalar(sa.select(Item).where(Item.region == region, Item.kind == kind, Item.key == key))
+def _known_items(s: Session, region: str, kinds: tuple[str, ...]) -> dict[tuple[str, str], Item]:
+    """The region's items of ``kinds`` by (kind, key), read in one query for ``_upsert_item``.
+
+    An import then makes no query per item: a lookup per item was a round trip (and
+    a flush) each, and on PostgreSQL, planned while the table was still empty, it
+    walked every item of the kind so far, so an import took time quadratic in its size.
+    """
+    return {(it.kind, it.key): it for it in s.scalars(sa.select(Item).where(Item.region == region,
+                                                                           Item.kind.in_(kinds)))}
+
+
+def _upsert_item(s: Session, known: dict[tuple[str, str], Item], region: str, kind: str, key: str, payload: dict,
+                 gold: str | None = None) -> Item:
+    """Insert or update one item; ``known`` is ``_known_items`` of the region (kept up to date here)."""
+    item = known.get((kind, key))
     if item is None:
-        item = Item(region=region, kind=kind, key=key, payload=payload, gold=gold)
+        item = known[(kind, key)] = Item(region=region, kind=kind, key=key, payload=payload, gold=gold)
         s.add(item)
     else:
         item.payload = payload
@@ -221,6 +234,7 @@ def import_region(s: Session, data_dir: str | Path, region: str, *, qual_subrout
         reg.street_names = names
         reg.imported_at = utcnow()
     rep.street_names = len(names)
+    known = _known_items(s, region, ("rank", "qual_rank", "describe", "qual_route"))
 
     if tasks_path.exists():
         for t in _read_jsonl(tasks_path):
@@ -229,10 +243,10 @@ def import_region(s: Session, data_dir: str | Path, region: str, *, qual_subrout
             payload["region"] = t.get("region") or region
             gold = t.get("gold")
             if gold in ("a", "b", "tie"):
-                _upsert_item(s, region, "qual_rank", t["pair_id"], payload, gold)
+                _upsert_item(s, known, region, "qual_rank", t["pair_id"], payload, gold)
                 rep.gold_items += 1
             else:
-                _upsert_item(s, region, "rank", t["pair_id"], payload)
+                _upsert_item(s, known, region, "rank", t["pair_id"], payload)
                 rep.rank_items += 1
 
     if lm_path.exists():
@@ -257,13 +271,13 @@ def import_region(s: Session, data_dir: str | Path, region: str, *, qual_subrout
                 rep.problems.append(f"Route {rec.get('route_id')!r} has no sub-routes; skipped.")
                 continue
             payload = _route_payload(rec, routes.get(rec["route_id"]), nodes, edges, pano_rows, region)
-            _upsert_item(s, region, "describe", rec["route_id"], payload)
+            _upsert_item(s, known, region, "describe", rec["route_id"], payload)
             payloads.append(payload)
             rep.describe_items += 1
         if payloads:
             shortest = min(payloads, key=lambda p: (p["length_m"] or len(p["steps"]), p["route_id"]))
             q = _trim_route(shortest, qual_subroutes)
-            _upsert_item(s, region, "qual_route", q["route_id"], q)
+            _upsert_item(s, known, region, "qual_route", q["route_id"], q)
             rep.qual_routes = 1
     s.flush()
     log.info(rep.summary())
@@ -427,6 +441,7 @@ def follow_items_from_descriptions(s: Session, *, region: str, data_dir: str | P
 
     check_region_name(region)
     rep = FollowReport(region=region)
+    known = _known_items(s, region, ("follow",))
     try:
         graph = region_graph(data_dir, region)
     except GraphMissingError:
@@ -458,7 +473,7 @@ def follow_items_from_descriptions(s: Session, *, region: str, data_dir: str | P
             "gold": gold, "start_node": gold[0], "start_heading": float(p["steps"][0].get("heading") or 0.0),
             "gold_length_m": _gold_length(graph, gold, p.get("length_m")),
         }
-        fitem = _upsert_item(s, region, "follow", payload["description_id"], payload)
+        fitem = _upsert_item(s, known, region, "follow", payload["description_id"], payload)
         s.flush()
         rep.excluded += _exclude_describers(s, fitem, region, item.key, [sub.worker_id])
         rep.items += 1
@@ -483,6 +498,7 @@ def follow_items_from_release(s: Session, release_dir: str | Path, *, region: st
     rel = load_release(release_dir)
     version = str(rel.manifest.get("version") or Path(release_dir).name)
     rep = FollowReport(region=region)
+    known = _known_items(s, region, ("follow",))
     try:
         graph = region_graph(data_dir, region)
     except GraphMissingError:
@@ -507,7 +523,7 @@ def follow_items_from_release(s: Session, release_dir: str | Path, *, region: st
                 "gold": gold, "start_node": gold[0], "start_heading": float(r.start_heading),
                 "gold_length_m": _gold_length(graph, gold, r.extra.get("length_m")),
             }
-            fitem = _upsert_item(s, region, "follow", f"rel-{version}-{r.id}", payload)
+            fitem = _upsert_item(s, known, region, "follow", f"rel-{version}-{r.id}", payload)
             s.flush()
             rep.excluded += _exclude_describers(s, fitem, region, r.route_id, [desc.worker_id] if desc else [])
             rep.items += 1

@@ -504,3 +504,19 @@ def test_a_task_token_without_the_pages_values_takes_the_full_path(sapp):
     r = c.post(path, data={"csrf_token": plain, "choice": "tie"})
     assert r.status_code == 303 and "/task/" in r.headers["Location"]
     assert count(sapp, Submission) == 1
+
+
+def test_an_import_reads_the_regions_items_once_not_once_per_item(sapp):
+    """Re-importing updates every item from one read of the region's items (a read per item was quadratic on PostgreSQL)."""
+    from annotation_ui import importer
+
+    with sapp.app_context():
+        s = db.session()
+        n_items = s.scalar(sa.select(sa.func.count()).select_from(Item))
+        rep = []
+        sent = _statements_during(sapp, lambda: rep.append(importer.import_region(s, sapp.config["DATA_DIR"], REGION)))
+        s.commit()
+        assert s.scalar(sa.select(sa.func.count()).select_from(Item)) == n_items  # idempotent
+    item_reads = [q for q in sent if q.startswith("SELECT") and " FROM items" in q]
+    assert len(item_reads) == 1, item_reads
+    assert rep[0].rank_items + rep[0].gold_items + rep[0].describe_items + rep[0].qual_routes >= 8
