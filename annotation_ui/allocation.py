@@ -35,9 +35,9 @@ class SubmitResult:
 _OPEN, _LEASED = sa.literal_column("'open'"), sa.literal_column("'leased'")
 
 
-def _available(now: dt.datetime):
-    return sa.or_(Assignment.status == _OPEN,
-                  sa.and_(Assignment.status == _LEASED, Assignment.lease_expires_at < now))
+def _available(now, a=Assignment):
+    """Open slots of ``a`` (the table or an alias of it), or leases that ran out by ``now``."""
+    return sa.or_(a.status == _OPEN, sa.and_(a.status == _LEASED, a.lease_expires_at < now))
 
 
 def active_lease(s: Session, worker_id: str, kind: str, now: dt.datetime | None = None) -> Assignment | None:
@@ -365,8 +365,9 @@ def _pg_submit_and_claim_statement():
     the worker's) and the next assignment (NULL when none was taken).
     """
     sub = _SUBMIT_UPDATE.returning(_A.c.id, _A.c.item_id).cte("sub")
-    ins = (sa.insert(_S).from_select(_SUBMISSION_COLS, _submission_row(sub.c.item_id).select_from(sub.join(_W, _W.c.id == sa.bindparam("p_worker"))))
-           .returning(_S.c.id).cte("ins"))
+    # One row of ``sub`` beside the worker's row (``_submission_row`` picks it by id).
+    row = _submission_row(sub.c.item_id).select_from(sub.join(_W, sa.true()))
+    ins = sa.insert(_S).from_select(_SUBMISSION_COLS, row).returning(_S.c.id).cte("ins")
     stored = sa.select(ins.c.id).exists()
     counted = (sa.update(_W).where(_W.c.id == sa.bindparam("p_worker"), stored)
                .values(n_submissions=_W.c.n_submissions + 1).cte("counted"))
@@ -434,19 +435,15 @@ def items_remaining(s: Session, worker_id: str, kind: str, now: dt.datetime | No
 def _remaining_statements() -> dict:
     """Build the counts of ``items_remaining`` once (bound parameters ``p_*``)."""
     now = _dt_param("p_now")
-
-    def open_or_lapsed(a):
-        return sa.or_(a.status == _OPEN, sa.and_(a.status == _LEASED, a.lease_expires_at < now))
-
     available = (sa.select(sa.func.count(sa.distinct(Assignment.item_id))).join(Batch, Batch.id == Assignment.batch_id)
-                 .where(Assignment.kind == sa.bindparam("p_kind"), open_or_lapsed(Assignment), Batch.active.is_(True)))
+                 .where(Assignment.kind == sa.bindparam("p_kind"), _available(now), Batch.active.is_(True)))
     mine = sa.select(Assignment.item_id).where(Assignment.worker_id == sa.bindparam("p_worker")).scalar_subquery()
     # Walk from the worker's own rows (an index on worker_id), not from the pool.
     own = sa.select(Assignment.item_id).where(Assignment.worker_id == sa.bindparam("p_worker")).distinct().subquery()
     slot = sa.orm.aliased(Assignment)
     open_slot = (sa.select(slot.id).join(Batch, Batch.id == slot.batch_id)
                  .where(slot.item_id == own.c.item_id, slot.kind == sa.bindparam("p_kind"), Batch.active.is_(True),
-                        open_or_lapsed(slot)))
+                        _available(now, slot)))
     batches = sa.select(sa.func.count(), sa.func.max(Batch.id), sa.func.count(sa.case((Batch.active.is_(True), 1))))
     return {"exact": available.where(Assignment.item_id.not_in(mine)), "available": available,
             "own": sa.select(sa.func.count()).select_from(own).where(open_slot.exists()), "batches": batches}

@@ -118,14 +118,16 @@ def _load_worker():
                                "invitation or from the crowd platform.")
     task_page = request.endpoint == "worker.task"
     aid = (request.view_args or {}).get("aid") if task_page else None
-    if task_page and request.method == "POST" and data.get("p") != "mturk" and isinstance(aid, str) and len(aid) <= 32:
+    if not (isinstance(aid, str) and len(aid) <= 32):
+        aid = None
+    if aid is not None and request.method == "POST" and data.get("p") != "mturk":
         stored = _rank_answer_at_once(data, aid)
         if stored is not None:
             return stored  # the view is skipped: the answer is in and the next pair leased
     # The task page and its post read in autocommit on PostgreSQL (see ``db.reading``);
     # a write still gets a transaction of its own from ``db.begin_write``.
     conn = db.reading(db.session()) if task_page else db.session().connection()
-    if isinstance(aid, str) and len(aid) <= 32:
+    if aid is not None:
         # The task page and its post: the worker and the task in one round trip.
         row = conn.execute(_WORKER_AND_TASK, {"wid": data["w"], "aid": aid}).mappings().first()
         if row is not None:

@@ -65,6 +65,12 @@ class Follower:
             self.state = d
         return d
 
+    def give_up_near_the_start(self) -> dict:
+        """Walk one block, then stop 40 m from the start: 5 blocks short of the goal."""
+        self.start()
+        self.act(0)
+        return self.act(8)
+
     def submission(self) -> Submission | None:
         with self.app.app_context():
             s = db.session()
@@ -318,20 +324,23 @@ def test_the_budget_ends_the_walk_before_a_move_past_it(described):
     assert "It stopped by itself when the walking budget was used up." in home
 
 
+def _assert_flagged_as_failed(app, sid: int, *, n_followers: int) -> None:
+    """The description ``sid`` is flagged for review: none of its ``n_followers`` reached the goal."""
+    with app.app_context():
+        s = db.session()
+        desc = s.get(Submission, sid)
+        assert desc.signals["followers"] == {"n": n_followers, "success": 0, "failed": True}
+        assert desc.signals["followers_failed"] and desc.signals["flagged"] and desc.sampled
+        s.rollback()
+
+
 def test_failing_followers_flag_the_description_for_review(described):
     app, sid = described
     for w in ("lost-1", "lost-2"):
         f = Follower(app, w)
-        f.start()
-        f.act(0)
-        f.act(8)  # stops 40 m from the start: 5 blocks from the goal
+        f.give_up_near_the_start()
         assert f.submission().answer["metrics"]["success"] == 0.0
-    with app.app_context():
-        s = db.session()
-        desc = s.get(Submission, sid)
-        assert desc.signals["followers"] == {"n": 2, "success": 0, "failed": True}
-        assert desc.signals["followers_failed"] and desc.signals["flagged"] and desc.sampled
-        s.rollback()
+    _assert_flagged_as_failed(app, sid, n_followers=2)
     from app_conftest_helpers import PASSWORD
 
     admin = app.test_client()
@@ -350,10 +359,7 @@ def test_failing_followers_flag_the_description_for_review(described):
 def test_recount_followers_applies_a_changed_threshold_to_every_description(described):
     """Walks recount their description as they are stored; ``recount-followers`` redoes them all after a change."""
     app, sid = described
-    f = Follower(app, "lost-one")
-    f.start()
-    f.act(0)
-    f.act(8)  # does not reach the goal
+    Follower(app, "lost-one").give_up_near_the_start()
     with app.app_context():
         s = db.session()
         assert s.get(Submission, sid).signals["followers"] == {"n": 1, "success": 0, "failed": False}  # 1 < 2
@@ -362,12 +368,7 @@ def test_recount_followers_applies_a_changed_threshold_to_every_description(desc
     r = app.test_cli_runner().invoke(args=["recount-followers"])
     assert r.exit_code == 0, r.output
     assert "Recounted the followers of 1 descriptions; 1 flagged as mostly failed." in r.output
-    with app.app_context():
-        s = db.session()
-        desc = s.get(Submission, sid)
-        assert desc.signals["followers"] == {"n": 1, "success": 0, "failed": True}
-        assert desc.signals["followers_failed"] and desc.signals["flagged"] and desc.sampled
-        s.rollback()
+    _assert_flagged_as_failed(app, sid, n_followers=1)
 
 
 def test_export_writes_follows_and_the_human_row(described, tmp_path):

@@ -34,6 +34,14 @@ def _worker(s, wid: str) -> Worker:
     return w
 
 
+def _claimed(sapp, name: str, kind: str):
+    """A new, qualified worker who has claimed a task of ``kind``: (client, worker URL, task path, page)."""
+    client = sapp.test_client()
+    base = arrive(client, name)
+    qualify_directly(sapp, name)
+    return (client, base, *claim(client, base, kind))
+
+
 def test_migrations_create_every_table_at_head(sapp):
     eng = sapp.extensions["t2n_db"]["engine"]
     names = set(sa.inspect(eng).get_table_names())
@@ -197,10 +205,7 @@ def _post_at_once(app, path: str, form: dict, n: int = 6) -> list:
 
 
 def test_concurrent_submits_store_exactly_one(sapp):
-    client = sapp.test_client()
-    base = arrive(client, "clicker")
-    qualify_directly(sapp, "clicker")
-    path, html = claim(client, base, "describe")
+    client, base, path, html = _claimed(sapp, "clicker", "describe")
     codes = [r.status_code for r in _post_at_once(sapp, path, route_form(html))]
     assert codes == [303] * 6
     assert count(sapp, Submission) == 1
@@ -262,10 +267,7 @@ def test_parallel_ranking_answers_each_store_once_and_lease_distinct_pairs(sapp)
 
 
 def test_export_writes_both_files_in_the_documented_format(sapp, tmp_path):
-    client = sapp.test_client()
-    base = arrive(client, "exp")
-    qualify_directly(sapp, "exp")
-    path, html = claim(client, base, "rank")
+    client, base, path, html = _claimed(sapp, "exp", "rank")
     assert client.post(path, data={"csrf_token": csrf_of(html, "rank-form"), "choice": "right"}).status_code == 303
     path, html = claim(client, base, "describe")
     assert client.post(path, data=route_form(html)).status_code == 303
@@ -303,10 +305,7 @@ def test_simulated_workers_are_labelled(app, tmp_path):
 
 def test_a_double_clicked_ranking_answer_stores_once_and_takes_one_next_pair(sapp):
     """Six copies of one answer at once: one submission, one next lease, every reply a redirect."""
-    c = sapp.test_client()
-    base = arrive(c, "doubler")
-    qualify_directly(sapp, "doubler")
-    path, html = claim(c, base, "rank")
+    c, base, path, html = _claimed(sapp, "doubler", "rank")
     form = {"csrf_token": csrf_of(html, "rank-form"), "choice": "right"}
     replies = [(r.status_code, r.headers.get("Location", "")) for r in _post_at_once(sapp, path, form)]
     assert [code for code, _ in replies] == [303] * 6
@@ -325,10 +324,7 @@ def test_a_double_clicked_ranking_answer_stores_once_and_takes_one_next_pair(sap
 
 def test_a_ranking_answer_hands_back_a_lease_the_worker_still_holds(sapp):
     """A worker with a second pair open (another tab) gets that one next, its lease extended, nothing new."""
-    c = sapp.test_client()
-    base = arrive(c, "twotabs")
-    qualify_directly(sapp, "twotabs")
-    path, html = claim(c, base, "rank")
+    c, base, path, html = _claimed(sapp, "twotabs", "rank")
     first = path.rsplit("/", 1)[-1]
     with sapp.app_context():
         s = db.session()
@@ -352,10 +348,7 @@ def test_a_ranking_answer_hands_back_a_lease_the_worker_still_holds(sapp):
 
 
 def test_a_ranking_answer_to_a_lease_lost_meanwhile_is_refused_and_stores_nothing(sapp):
-    c = sapp.test_client()
-    base = arrive(c, "loser")
-    qualify_directly(sapp, "loser")
-    path, html = claim(c, base, "rank")
+    c, base, path, html = _claimed(sapp, "loser", "rank")
     aid = path.rsplit("/", 1)[-1]
     with sapp.app_context():
         s = db.session()
@@ -448,10 +441,7 @@ def _statements_during(sapp, fn) -> list[str]:
 
 def test_a_ranking_answer_is_stored_without_reading_the_task_first(sapp):
     """The page's signed token carries what the answer needs; the store's own conditions do the checks."""
-    c = sapp.test_client()
-    base = arrive(c, "quick")
-    qualify_directly(sapp, "quick")
-    path, html = claim(c, base, "rank")
+    c, base, path, html = _claimed(sapp, "quick", "rank")
     with sapp.app_context():
         a = db.session().get(Assignment, path.rsplit("/", 1)[-1])
         left, served_at, item_id = a.item.payload.get("left", "a"), a.served_at, a.item_id
@@ -474,10 +464,7 @@ def test_a_ranking_answer_is_stored_without_reading_the_task_first(sapp):
 
 
 def test_a_blocked_worker_stores_nothing_with_a_lease_still_in_hand(sapp):
-    c = sapp.test_client()
-    base = arrive(c, "blocked")
-    qualify_directly(sapp, "blocked")
-    path, html = claim(c, base, "rank")
+    c, base, path, html = _claimed(sapp, "blocked", "rank")
     with sapp.app_context():
         s = db.session()
         s.execute(sa.update(Worker).where(Worker.id == "selfhosted:blocked").values(blocked=True))
@@ -491,10 +478,7 @@ def test_a_task_token_without_the_pages_values_takes_the_full_path(sapp):
     """The home page's "return" token is a plain task token; posted as an answer it is still checked and stored."""
     from annotation_ui import security
 
-    c = sapp.test_client()
-    base = arrive(c, "plain")
-    qualify_directly(sapp, "plain")
-    path, _ = claim(c, base, "rank")
+    c, base, path, _ = _claimed(sapp, "plain", "rank")
     aid = path.rsplit("/", 1)[-1]
     with sapp.test_request_context():
         plain = security.csrf_token("task", aid, "selfhosted:plain")
