@@ -95,8 +95,10 @@ def _claim_statement(open_slots: bool, with_batch: bool):
     now = sa.bindparam("p_now", type_=Assignment.__table__.c.leased_at.type)
     # NOT EXISTS, one probe of UNIQUE (item_id, worker_id) per candidate slot; NOT IN
     # (the worker's items) would list them all on every claim, ever slower for a busy worker.
-    done_before = sa.select(mine.id).where(mine.item_id == a2.item_id,
-                                           mine.worker_id == sa.bindparam("p_worker")).exists()
+    # OFFSET 0 keeps PostgreSQL from turning the probe into an anti-join, which it plans
+    # (from statistics taken when no slot had a worker) as reading all the worker's rows.
+    done_before = (sa.select(mine.id).where(mine.item_id == a2.item_id, mine.worker_id == sa.bindparam("p_worker"))
+                   .offset(0).exists())
     q = (sa.select(a2.id).join(Batch, Batch.id == a2.batch_id)
          .where(a2.kind == sa.bindparam("p_kind"), Batch.active.is_(True), ~done_before))
     if with_batch:

@@ -423,6 +423,31 @@ def test_claims_walk_the_partial_pool_indexes(sapp):
         s.rollback()
 
 
+def test_a_claim_skips_done_items_by_probing_the_unique_index(sapp):
+    """Items the worker did are skipped by one probe of UNIQUE (item_id, worker_id) per slot tried.
+
+    Not by reading all the worker's rows, which grow by one with every answer: on
+    PostgreSQL an anti-join did that (about 500 rows per claim after 500 answers).
+    """
+    eng = sapp.extensions["t2n_db"]["engine"]
+    now = dt.datetime(2026, 1, 1)
+    values = {"p_worker": "selfhosted:x", "p_kind": "rank", "p_now": now, "p_batch": None,
+              "p_expires": now + dt.timedelta(minutes=5), "p_ext_a": None, "p_ext_t": None}
+    comp = allocation._claim_statement(True, False).compile(dialect=eng.dialect)
+    params = comp.construct_params(values)
+    if comp.positional:
+        params = tuple(params[name] for name in comp.positiontup)
+    with eng.connect() as conn:
+        with conn.begin():
+            if eng.dialect.name == "sqlite":
+                plan = " ".join(str(r[-1]) for r in conn.exec_driver_sql("EXPLAIN QUERY PLAN " + str(comp), params))
+                assert "CORRELATED" in plan and "(item_id=? AND worker_id=?)" in plan, plan  # the UNIQUE index
+            else:
+                conn.exec_driver_sql("SET LOCAL enable_seqscan = off")  # a tiny test table would be scanned whole
+                plan = " ".join(r[0] for r in conn.exec_driver_sql("EXPLAIN " + str(comp), params))
+                assert "Anti Join" not in plan and "SubPlan" in plan, plan
+                assert "uq_assignments_item_worker" in plan, plan
+
 def _statements_during(sapp, fn) -> list[str]:
     """Run ``fn`` and return the SQL statements the app sent meanwhile."""
     seen: list[str] = []
