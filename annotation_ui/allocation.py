@@ -20,7 +20,7 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from .db import begin_write, reading
+from .db import Direct, autocommit, begin_write
 from .models import Assignment, Batch, Submission, Worker, utcnow
 
 
@@ -345,15 +345,24 @@ def _write_in_transaction(s: Session, p: dict) -> tuple[int | None, str | None]:
 def _write_pg(s: Session, p: dict) -> tuple[int | None, str | None]:
     """PostgreSQL: ``submit_and_claim``'s writes as one statement, so one round trip.
 
-    Run on the request's autocommit connection (``db.reading``), the statement is
-    its own transaction: no BEGIN and COMMIT round trips. Its parts see one
+    Run in autocommit (``db.autocommit``, straight on the driver: ``db.Direct``),
+    the statement is its own transaction: no BEGIN and COMMIT round trips. Its parts see one
     snapshot, so the lease just submitted still reads as held; the held-lease
     step leaves it out by id. A conflict on a UNIQUE constraint fails the whole
     statement (``IntegrityError``, nothing written). Only open slots are taken here.
     """
-    sid, nxt = reading(s).execute(_pg_submit_and_claim_statement(), p).one()
-    s.commit()
-    return sid, nxt
+    if s.in_transaction():  # the caller has read in a transaction of its own: go on in it
+        sid, nxt = s.connection().execute(_pg_submit_and_claim_statement(), p).one()
+        s.commit()
+        return sid, nxt
+    with autocommit(s.get_bind()) as conn:
+        row = _pg_submit_and_claim_direct().first(conn, p)
+    return row["sid"], row["next_id"]
+
+
+@functools.lru_cache(maxsize=None)
+def _pg_submit_and_claim_direct() -> Direct:
+    return Direct(_pg_submit_and_claim_statement())
 
 
 @functools.lru_cache(maxsize=None)

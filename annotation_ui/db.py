@@ -198,11 +198,6 @@ def begin_write(s: Session) -> Session:
     bind = s.get_bind()
     if s.in_transaction() and not (s.new or s.dirty or s.deleted or s.info.get("t2n_writing")):
         if bind.dialect.name != "sqlite":
-            if s.connection().get_execution_options().get("isolation_level") != "AUTOCOMMIT":  # see ``reading``
-                s.info["t2n_writing"] = True
-                return s
-            s.commit()  # leave the autocommit connection: the write gets a transaction of its own
-            s.connection()
             s.info["t2n_writing"] = True
             return s
         # SQLite: end the read (a deferred BEGIN) and take the write lock on the same
@@ -223,16 +218,85 @@ def begin_write(s: Session) -> Session:
     return s
 
 
-def reading(s: Session) -> sa.Connection:
-    """Return the session's connection for a request that, as a rule, only reads.
+class Direct:
+    """A Core statement compiled once per dialect and run straight on the DBAPI cursor.
 
-    On PostgreSQL it runs in autocommit: under READ COMMITTED a transaction adds
-    nothing to a request's reads but the round trips of its BEGIN and COMMIT.
-    ``begin_write`` still writes in a transaction of its own.
+    For the ranking loop's two statements (the task page's read and, on
+    PostgreSQL, the answer's one-statement store). There, SQLAlchemy's work on
+    each execution (the cache key of a large statement, the execution context and
+    result object, an ORM session around it) cost the app more CPU than the
+    statement costs the database. The SQL, the bind types and the result types
+    stay SQLAlchemy's own; only the execution is direct.
+
+    Each statement runs alone, in autocommit (see ``autocommit``). The engine's
+    ``before_cursor_execute`` and ``after_cursor_execute`` listeners still see it.
     """
-    if s.get_bind().dialect.name == "postgresql" and not s.in_transaction():
-        return s.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
-    return s.connection()
+
+    def __init__(self, stmt):
+        self.stmt = stmt
+        self._plans: dict[str, tuple] = {}
+
+    def _plan(self, dialect) -> tuple:
+        plan = self._plans.get(dialect.name)
+        if plan is None:
+            comp = self.stmt.compile(dialect=dialect)
+            binds = {name: b for b, name in comp.bind_names.items()}
+            procs = {name: b.type.dialect_impl(dialect).bind_processor(dialect) for name, b in binds.items()}
+            fixed = {name: b.effective_value for name, b in binds.items() if not b.required}
+            order = tuple(comp.positiontup) if comp.positional else None
+            cols = list(self.stmt.exported_columns)  # a SELECT's columns, or those of RETURNING
+            out = tuple((c.key, c.type.dialect_impl(dialect).result_processor(dialect, None)) for c in cols)
+            plan = self._plans[dialect.name] = (comp.string, procs, fixed, order, out)
+        return plan
+
+    def first(self, conn: sa.Connection, params: dict) -> dict | None:
+        """Run the statement on ``conn`` (from ``autocommit``); return its first row by column key, or None."""
+        sql, procs, fixed, order, out = self._plan(conn.dialect)
+        values = dict(fixed)
+        for name, value in params.items():
+            f = procs.get(name)
+            values[name] = f(value) if f is not None and value is not None else value
+        args = tuple(values[n] for n in order) if order is not None else values
+        dbapi_conn = conn.connection.driver_connection
+        cursor = dbapi_conn.cursor()
+        try:
+            events = conn.dispatch.before_cursor_execute or conn.dispatch.after_cursor_execute
+            if events:
+                conn.dispatch.before_cursor_execute(conn, cursor, sql, args, None, False)
+            cursor.execute(sql, args)
+            if events:
+                conn.dispatch.after_cursor_execute(conn, cursor, sql, args, None, False)
+            row = cursor.fetchone()
+        except conn.dialect.loaded_dbapi.Error as e:
+            # As SQLAlchemy would: its own exception class (IntegrityError, ...), and a
+            # connection that was lost does not go back to the pool.
+            if conn.dialect.is_disconnect(e, dbapi_conn, cursor):
+                conn.invalidate(e)
+            raise sa.exc.DBAPIError.instance(sql, args, e, conn.dialect.loaded_dbapi.Error,
+                                             dialect=conn.dialect) from e
+        finally:
+            cursor.close()
+        if row is None:
+            return None
+        return {key: (f(v) if f is not None else v) for (key, f), v in zip(out, row)}
+
+
+@contextlib.contextmanager
+def autocommit(engine: Engine) -> Iterator[sa.Connection]:
+    """A pooled connection on which each statement is its own transaction (for ``Direct``).
+
+    PostgreSQL: the ``AUTOCOMMIT`` isolation level, reset when the connection goes
+    back to the pool. SQLite: its connections already leave BEGIN to SQLAlchemy
+    (see ``make_engine``), so a statement run outside one commits by itself.
+    """
+    if engine.dialect.name == "postgresql":
+        conn = engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+    else:
+        conn = engine.connect()
+    try:
+        yield conn
+    finally:
+        conn.close()
 
 
 def close_session(exc=None) -> None:

@@ -124,17 +124,16 @@ def _load_worker():
         stored = _rank_answer_at_once(data, aid)
         if stored is not None:
             return stored  # the view is skipped: the answer is in and the next pair leased
-    # The task page and its post read in autocommit on PostgreSQL (see ``db.reading``);
-    # a write still gets a transaction of its own from ``db.begin_write``.
-    conn = db.reading(db.session()) if task_page else db.session().connection()
     if aid is not None:
-        # The task page and its post: the worker and the task in one round trip.
-        row = conn.execute(_WORKER_AND_TASK, {"wid": data["w"], "aid": aid}).mappings().first()
+        # The task page and its post: the worker and the task in one round trip, in
+        # autocommit (a write still gets a transaction of its own from ``db.begin_write``).
+        with db.autocommit(db.engine()) as conn:
+            row = _WORKER_AND_TASK_DIRECT.first(conn, {"wid": data["w"], "aid": aid})
         if row is not None:
             g.t2n_task = (aid, _task_from_row(row))
             row = {c.name: row[c.name] for c in Worker.__table__.c}
     else:
-        row = conn.execute(_WORKER_BY_ID, {"wid": data["w"]}).mappings().first()
+        row = db.session().connection().execute(_WORKER_BY_ID, {"wid": data["w"]}).mappings().first()
     worker = WorkerRow(**row) if row is not None else None
     if worker is None:
         abort(403, description="This link is not valid. Please open the task again from your invitation.")
@@ -402,6 +401,7 @@ _WORKER_AND_TASK = (sa.select(Worker.__table__, *_TASK_COLUMNS)
                     .select_from(Worker.__table__.outerjoin(_A.join(_I, _I.c.id == _A.c.item_id),
                                                             _A.c.id == sa.bindparam("aid")))
                     .where(Worker.__table__.c.id == sa.bindparam("wid")))
+_WORKER_AND_TASK_DIRECT = db.Direct(_WORKER_AND_TASK)
 
 
 def _task_from_row(r) -> TaskRow | None:

@@ -212,19 +212,17 @@ def test_concurrent_submits_store_exactly_one(sapp):
 
 
 def test_a_write_after_reading_is_one_transaction(sapp):
-    """begin_write after a read (SQLite: upgraded in place; PostgreSQL: after an autocommit read) is atomic."""
+    """begin_write after a read (SQLite: upgraded in place; PostgreSQL: the read's transaction goes on) is atomic."""
     with sapp.app_context():
         s = db.session()
         _worker(s, "reader")
-        for first in (lambda: db.reading(s), lambda: s.connection()):
-            first().execute(sa.select(Worker.id)).all()
-            db.begin_write(s)
-            s.execute(sa.update(Worker).where(Worker.id == "selfhosted:reader").values(n_submissions=7))
-            s.execute(sa.update(Worker).where(Worker.id == "selfhosted:reader").values(blocked=True))
-            s.rollback()  # both updates go, together
-            assert s.execute(sa.select(Worker.n_submissions, Worker.blocked)
-                             .where(Worker.id == "selfhosted:reader")).one() == (0, False)
-            s.rollback()
+        s.connection().execute(sa.select(Worker.id)).all()
+        db.begin_write(s)
+        s.execute(sa.update(Worker).where(Worker.id == "selfhosted:reader").values(n_submissions=7))
+        s.execute(sa.update(Worker).where(Worker.id == "selfhosted:reader").values(blocked=True))
+        s.rollback()  # both updates go, together
+        assert s.execute(sa.select(Worker.n_submissions, Worker.blocked)
+                         .where(Worker.id == "selfhosted:reader")).one() == (0, False)
 
 
 def test_parallel_ranking_answers_each_store_once_and_lease_distinct_pairs(sapp):
@@ -486,6 +484,37 @@ def test_a_ranking_answer_is_stored_without_reading_the_task_first(sapp):
         assert sub.source == "human" and sub.started_at == served_at and sub.sampled  # a worker's first is sampled
         assert sub.answer["served_left"] == left and sub.answer["winner"] == left and sub.answer["choice"] == "left"
         assert sub.signals["time_s"] == pytest.approx(sub.time_s, abs=0.01)
+
+
+def test_a_direct_statement_keeps_sqlalchemys_types_events_and_errors(sapp):
+    """``db.Direct`` runs on the driver but binds and reads as SQLAlchemy would, and raises its exceptions."""
+    from annotation_ui.models import Region
+
+    eng = sapp.extensions["t2n_db"]["engine"]
+    when = dt.datetime(2026, 5, 1, 12, 30, tzinfo=dt.timezone(dt.timedelta(hours=3)))
+    ins = db.Direct(sa.insert(Region).values(name=sa.bindparam("name"),
+                                              street_names=sa.bindparam("names", type_=Region.street_names.type),
+                                              imported_at=sa.bindparam("at", type_=Region.imported_at.type))
+                    .returning(Region.name, Region.street_names, Region.imported_at))
+    seen: list[str] = []
+
+    def log(conn, cursor, statement, *args):
+        seen.append(statement)
+
+    sa.event.listen(eng, "before_cursor_execute", log)
+    try:
+        with db.autocommit(eng) as conn:
+            row = ins.first(conn, {"name": "direct", "names": ["Mannerheimintie", "Ääkkösentie"], "at": when})
+        assert row == {"name": "direct", "street_names": ["Mannerheimintie", "Ääkkösentie"], "imported_at": when}
+        assert row["imported_at"].tzinfo is not None  # read back as an aware UTC datetime
+        assert seen and seen[0].startswith("INSERT")
+        with db.autocommit(eng) as conn, pytest.raises(IntegrityError):  # the same name again
+            ins.first(conn, {"name": "direct", "names": [], "at": when})
+        with db.autocommit(eng) as conn:  # each statement was its own transaction: the first row stayed
+            assert db.Direct(sa.select(Region.name).where(Region.name == "direct")).first(conn, {}) == {"name": "direct"}
+            assert db.Direct(sa.select(Region.name).where(Region.name == "nowhere")).first(conn, {}) is None
+    finally:
+        sa.event.remove(eng, "before_cursor_execute", log)
 
 
 def test_a_blocked_worker_stores_nothing_with_a_lease_still_in_hand(sapp):
