@@ -25,7 +25,7 @@ import os
 import secrets
 from pathlib import Path
 
-from flask import Flask
+from flask import Flask, current_app, request, url_for
 
 from . import db, settings
 
@@ -48,6 +48,16 @@ def _secret_key_from_instance(instance: Path) -> str:
         msg = f"{str(path)!r} is empty; delete it so a new secret key is made, or set SECRET_KEY."
         raise RuntimeError(msg)
     return key
+
+
+def static_url(filename: str) -> str:
+    """``url_for('static', filename=...)``, built once per file and script root (templates call it on every page)."""
+    cache = current_app.extensions.setdefault("t2n_static_urls", {})
+    key = (request.script_root, filename)
+    url = cache.get(key)
+    if url is None:
+        url = cache[key] = url_for("static", filename=filename)
+    return url
 
 
 def create_app(test_config: dict | None = None) -> Flask:
@@ -84,6 +94,8 @@ def create_app(test_config: dict | None = None) -> Flask:
     app.register_blueprint(media.bp)
     app.register_blueprint(api.bp)
     app.after_request(security.add_security_headers)
+    app.session_interface = security.AdminSessions()
+    app.add_template_global(static_url)
     worker.register_error_pages(app)
     cli.register(app)
     return app

@@ -19,7 +19,7 @@ from .models import Assignment, Batch, Item, Payment, QualificationAttempt, Subm
 bp = Blueprint("admin", __name__, url_prefix="/admin")
 
 
-@bp.app_context_processor
+@bp.context_processor  # admin pages only: nothing else renders admin templates
 def _inject():
     return {"admin_csrf": security.admin_csrf if session.get("admin") else (lambda: "")}
 

@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 from flask import abort, current_app, redirect, request, session, url_for
+from flask.sessions import NullSession, SecureCookieSessionInterface
 from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 
 TICKET_SALT = "talk2nav.ticket.v1"
@@ -149,6 +150,36 @@ def admin_required(view):
         return view(*args, **kwargs)
 
     return wrapped
+
+
+# -- sessions -----------------------------------------------------------------------
+class _NoSession(NullSession):
+    """The read-only empty session of a request that keeps no state (see ``AdminSessions``)."""
+
+    def _fail(self, *args, **kwargs):
+        msg = ("This request has no session: only /admin pages keep state in the session cookie "
+               "(annotation_ui.security.AdminSessions). Worker state travels in the signed ticket.")
+        raise RuntimeError(msg)
+
+    __setitem__ = __delitem__ = clear = pop = popitem = update = setdefault = _fail
+
+
+class AdminSessions(SecureCookieSessionInterface):
+    """Flask's signed-cookie session, opened only where it can hold anything.
+
+    Only the admin side keeps state in the session: the sign-in and its CSRF
+    nonce. A request outside ``/admin`` that brings no session cookie (every
+    crowd worker's request) gets an empty, read-only session instead of a
+    freshly built signed one. An admin's browser sends the cookie, so the admin
+    API and pages read the real session as before.
+    """
+
+    null_session_class = _NoSession
+
+    def open_session(self, app, request):
+        if not request.path.startswith("/admin") and self.get_cookie_name(app) not in request.cookies:
+            return None  # Flask then uses null_session_class
+        return super().open_session(app, request)
 
 
 # -- headers ------------------------------------------------------------------------

@@ -255,6 +255,40 @@ def test_admin_login_does_not_redirect_off_site(client):
     assert r.headers["Location"] == "/admin/"
 
 
+
+def test_worker_pages_keep_no_session_and_the_admin_keeps_its_own(app, client):
+    """Only /admin keeps state in the session cookie; a worker's page neither reads nor sets one."""
+    from flask import session
+
+    from annotation_ui.security import AdminSessions
+
+    base = qualified_worker(app, client, "cookieless")
+    path, _ = claim(client, base, "rank")
+    page = client.get(path)
+    assert page.status_code == 200
+    assert "Set-Cookie" not in page.headers and "Cookie" not in page.headers.get("Vary", "")
+    assert isinstance(app.session_interface, AdminSessions)
+    with app.test_request_context(path):
+        app.preprocess_request()
+        with pytest.raises(RuntimeError, match="only /admin pages keep state"):
+            session["x"] = 1
+    admin_login(client)  # the admin's cookie: the real session, on admin pages and the admin API alike
+    assert client.get("/admin/").status_code == 200
+    assert client.get("/api/admin/progress").status_code == 200
+    worker_page = client.get(path)  # the same browser: the cookie comes along, nothing breaks
+    assert worker_page.status_code == 200
+
+
+def test_static_urls_are_built_once_and_follow_the_script_root(app):
+    from flask import url_for
+
+    from annotation_ui import static_url
+
+    with app.test_request_context("/"):
+        assert static_url("css/app.css") == url_for("static", filename="css/app.css") == "/static/css/app.css"
+    with app.test_request_context("/", base_url="http://localhost/annotate"):  # mounted under a prefix
+        assert static_url("css/app.css") == url_for("static", filename="css/app.css") == "/annotate/static/css/app.css"
+
 # -- images -----------------------------------------------------------------------------
 @pytest.fixture
 def own_app(tmp_path):
