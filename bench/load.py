@@ -396,14 +396,18 @@ def _app_clients(args) -> dict:
 
     threads = [threading.Thread(target=loop, args=(i,)) for i in idents]
     done = threading.Event()
-    probe = threading.Thread(target=_lag_probe, args=(done, out), daemon=True)
-    probe.start()
+    # The lag is reported for the crowd-like load only; in a saturation slice its 100
+    # wake-ups a second would be client work that the anchor's slices do not have.
+    probe = threading.Thread(target=_lag_probe, args=(done, out), daemon=True) if mode == "crowd" else None
+    if probe is not None:
+        probe.start()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     done.set()
-    probe.join()
+    if probe is not None:
+        probe.join()
     out["client_cpu_s"] = time.process_time() - cpu0
     return out
 
