@@ -35,6 +35,12 @@ class SubmitResult:
 _OPEN, _LEASED = sa.literal_column("'open'"), sa.literal_column("'leased'")
 
 
+# LIMIT 1 and OFFSET 0 as literals too. As bound parameters a generic plan does not know
+# the LIMIT is 1: it costs the claim as if it read a tenth of the pool, so PostgreSQL
+# keeps choosing custom plans and plans the answer's statement anew on every execution.
+_ONE, _ZERO = sa.literal_column("1", sa.Integer), sa.literal_column("0", sa.Integer)
+
+
 def _available(now, a=Assignment):
     """Open slots of ``a`` (the table or an alias of it), or leases that ran out by ``now``."""
     return sa.or_(a.status == _OPEN, sa.and_(a.status == _LEASED, a.lease_expires_at < now))
@@ -98,7 +104,7 @@ def _claim_statement(open_slots: bool, with_batch: bool):
     # OFFSET 0 keeps PostgreSQL from turning the probe into an anti-join, which it plans
     # (from statistics taken when no slot had a worker) as reading all the worker's rows.
     done_before = (sa.select(mine.id).where(mine.item_id == a2.item_id, mine.worker_id == sa.bindparam("p_worker"))
-                   .offset(0).exists())
+                   .offset(_ZERO).exists())
     q = (sa.select(a2.id).join(Batch, Batch.id == a2.batch_id)
          .where(a2.kind == sa.bindparam("p_kind"), Batch.active.is_(True), ~done_before))
     if with_batch:
@@ -107,7 +113,7 @@ def _claim_statement(open_slots: bool, with_batch: bool):
         q = q.where(a2.status == _OPEN).order_by(a2.slot, a2.item_id)
     else:
         q = q.where(a2.status == _LEASED, a2.lease_expires_at < now).order_by(a2.lease_expires_at)
-    pick = q.limit(1).with_for_update(of=a2, skip_locked=True).scalar_subquery()
+    pick = q.limit(_ONE).with_for_update(of=a2, skip_locked=True).scalar_subquery()
     return (sa.update(Assignment)
             .where(Assignment.id == pick, _available(now))
             # The task page follows the claim's redirect at once: time on task starts now.
@@ -231,7 +237,7 @@ _SUBMIT_INSERT = (sa.insert(_S).from_select(_SUBMISSION_COLS, _submission_row(sa
 _COUNT_SUBMISSION = (sa.update(_W).where(_W.c.id == sa.bindparam("p_worker"))
                      .values(n_submissions=_W.c.n_submissions + 1))
 _HELD = (sa.select(_A.c.id).where(_A.c.worker_id == sa.bindparam("p_worker"), _A.c.kind == sa.bindparam("p_kind"),
-                                  _A.c.status == "leased").order_by(_A.c.leased_at).limit(1))
+                                  _A.c.status == "leased").order_by(_A.c.leased_at).limit(_ONE))
 _EXTEND_HELD = (sa.update(_A).where(_A.c.id == sa.bindparam("p_held"), _A.c.worker_id == sa.bindparam("p_worker"),
                                     _A.c.status == "leased")
                 .values(lease_expires_at=_dt_param("p_expires")))
@@ -387,7 +393,7 @@ def _pg_submit_and_claim_statement():
     # newest entries there; the older ones are dead versions of leases since submitted.
     held_id = (sa.select(other.id).where(other.worker_id == sa.bindparam("p_worker"), other.kind == sa.bindparam("p_kind"),
                                           other.status == "leased", other.id != sa.bindparam("p_aid"))
-               .order_by(other.leased_at.desc()).limit(1).scalar_subquery())
+               .order_by(other.leased_at.desc()).limit(_ONE).scalar_subquery())
     held = (sa.update(_A).where(_A.c.id == held_id, _A.c.worker_id == sa.bindparam("p_worker"),
                                 _A.c.status == "leased", stored)
             .values(lease_expires_at=_dt_param("p_expires")).returning(_A.c.id).cte("held"))

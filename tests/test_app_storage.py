@@ -517,6 +517,35 @@ def test_a_direct_statement_keeps_sqlalchemys_types_events_and_errors(sapp):
         sa.event.remove(eng, "before_cursor_execute", log)
 
 
+def test_the_answers_statement_keeps_one_plan_on_postgresql(sapp):
+    """LIMIT and OFFSET are literals, so PostgreSQL's generic plan of the answer's statement is costed right and kept.
+
+    As bound parameters, the generic plan read as if the claim took a tenth of the
+    pool; PostgreSQL then chose a custom plan, planned anew, on every answer.
+    """
+    import re
+    from types import SimpleNamespace
+
+    eng = sapp.extensions["t2n_db"]["engine"]
+    if eng.dialect.name != "postgresql":
+        pytest.skip("the choice between generic and custom plans is PostgreSQL's")
+    for stmt in (allocation._pg_submit_and_claim_statement(), allocation._claim_statement(True, False)):
+        sql = str(stmt.compile(dialect=eng.dialect))
+        assert not re.search(r"\b(?:LIMIT|OFFSET) %\(", sql), sql
+    now = utcnow()
+    lease = SimpleNamespace(id="no-such-lease", kind="rank", served_at=now, leased_at=now)
+    p = allocation._submit_params(lease, "selfhosted:nobody", answer={}, time_s=1.0, keystrokes=None,
+                                  paste_events=None, signals={}, sampling=allocation.Sampling(), now=now)
+    p.update(p_batch=None, p_expires=now, p_ext_a=None, p_ext_t=None)
+    with db.autocommit(eng) as conn:
+        for _ in range(12):  # psycopg prepares it on its 5th run; PostgreSQL weighs the plans after 5 more
+            # A lease that does not exist: nothing is stored, nothing is claimed.
+            assert allocation._pg_submit_and_claim_direct().first(conn, p) == {"sid": None, "next_id": None}
+        plans = conn.connection.driver_connection.execute(
+            "SELECT generic_plans, custom_plans FROM pg_prepared_statements WHERE statement LIKE 'WITH sub AS%'"
+        ).fetchall()
+    assert plans and plans[0][0] > 0, plans  # generic plans in use: no planning per answer
+
 def test_a_blocked_worker_stores_nothing_with_a_lease_still_in_hand(sapp):
     c, base, path, html = _claimed(sapp, "blocked", "rank")
     with sapp.app_context():
