@@ -275,7 +275,8 @@ class Direct:
             raise sa.exc.DBAPIError.instance(sql, args, e, conn.dialect.loaded_dbapi.Error,
                                              dialect=conn.dialect) from e
         finally:
-            cursor.close()
+            with contextlib.suppress(conn.dialect.loaded_dbapi.Error):  # its connection may be gone
+                cursor.close()
         if row is None:
             return None
         return {key: (f(v) if f is not None else v) for (key, f), v in zip(out, row)}

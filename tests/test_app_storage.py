@@ -517,6 +517,24 @@ def test_a_direct_statement_keeps_sqlalchemys_types_events_and_errors(sapp):
         sa.event.remove(eng, "before_cursor_execute", log)
 
 
+def test_a_direct_statement_on_a_lost_connection_fails_once_and_the_pool_recovers(sapp):
+    """A server that dropped the connection: SQLAlchemy's error, that connection discarded, the next one works."""
+    eng = sapp.extensions["t2n_db"]["engine"]
+    if eng.dialect.name != "postgresql":
+        pytest.skip("needs a server that can end a session")
+    one = db.Direct(sa.select(sa.literal(1, sa.Integer).label("n")))
+    with db.autocommit(eng) as conn:
+        pid = conn.connection.driver_connection.info.backend_pid
+    with eng.connect() as admin:
+        admin.execute(sa.text("SELECT pg_terminate_backend(:pid)"), {"pid": pid})
+        admin.commit()
+    with db.autocommit(eng) as conn, pytest.raises(sa.exc.OperationalError) as err:
+        assert conn.connection.driver_connection.info.backend_pid == pid  # the pool handed back the dead one
+        one.first(conn, {})
+    with db.autocommit(eng) as conn:
+        assert conn.connection.driver_connection.info.backend_pid != pid
+        assert one.first(conn, {}) == {"n": 1}
+
 def test_the_answers_statement_keeps_one_plan_on_postgresql(sapp):
     """LIMIT and OFFSET are literals, so PostgreSQL's generic plan of the answer's statement is costed right and kept.
 
