@@ -290,14 +290,10 @@ def autocommit(engine: Engine) -> Iterator[sa.Connection]:
     back to the pool. SQLite: its connections already leave BEGIN to SQLAlchemy
     (see ``make_engine``), so a statement run outside one commits by itself.
     """
-    if engine.dialect.name == "postgresql":
-        conn = engine.connect().execution_options(isolation_level="AUTOCOMMIT")
-    else:
-        conn = engine.connect()
-    try:
+    with engine.connect() as conn:
+        if engine.dialect.name == "postgresql":
+            conn.execution_options(isolation_level="AUTOCOMMIT")  # on this connection, in place
         yield conn
-    finally:
-        conn.close()
 
 
 def close_session(exc=None) -> None:

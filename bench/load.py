@@ -193,7 +193,7 @@ class Server:
     """A gunicorn process group on 127.0.0.1 that this script started (and stops)."""
 
     def __init__(self, app_spec: str, env: dict, *, workers: int, health: str, log_path: Path,
-                 worker_class: str = "sync", threads: int = 2):
+                 worker_class: str = "sync", threads: int = 2, cwd: Path = ROOT):
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         self.log = open(log_path, "w")
@@ -203,7 +203,7 @@ class Server:
             # Kept-alive connections: a paced worker's next request reuses its socket.
             cmd += ["--threads", str(threads), "--keep-alive", "10"]
         cmd.append(app_spec)
-        self.proc = subprocess.Popen(cmd, env={**os.environ, **env}, cwd=str(ROOT), stdout=self.log,
+        self.proc = subprocess.Popen(cmd, env={**os.environ, **env}, cwd=str(cwd), stdout=self.log,
                                      stderr=subprocess.STDOUT, start_new_session=True)
         self._wait(health)
 

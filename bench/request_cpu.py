@@ -77,10 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         L.prepare_db(data, db_url, tmp / "inst", workers_per_item=3)
         env = L.app_env(data, db_url, tmp / "inst")
         for name, tree in (("baseline", base_tree), ("this tree", ROOT)):
-            L.ROOT = tree  # gunicorn runs from (and imports) this tree
+            # gunicorn runs from (and imports) that tree
             servers[name] = L.Server("annotation_ui:create_app()", {**env, "PYTHONPATH": str(tree)}, workers=1,
-                                     health="/api/health", log_path=tmp / f"{name.replace(' ', '-')}.log")
-        L.ROOT = ROOT
+                                     health="/api/health", log_path=tmp / f"{name.replace(' ', '-')}.log", cwd=tree)
         from annotation_ui.simulate import SimWorker
 
         ids = L.sign_in(servers["this tree"].base_url, 2, prefix="sim-cpu-", graph_dir=data / "bench" / "graph", seed=0)
