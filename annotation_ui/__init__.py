@@ -32,6 +32,19 @@ from . import db, settings
 log = logging.getLogger(__name__)
 
 
+def write_secret_key(instance: str | Path) -> Path:
+    """Write a new random secret key to ``<instance>/secret_key`` (mode 600, atomically); return its path."""
+    instance = Path(instance)
+    instance.mkdir(parents=True, exist_ok=True)
+    path = instance / "secret_key"
+    tmp = instance / f".secret_key.{os.getpid()}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(secrets.token_urlsafe(48))
+    os.replace(tmp, path)
+    return path
+
+
 def _secret_key_from_instance(instance: Path) -> str:
     """Read the instance's secret key file, creating it (mode 600) the first time."""
     path = instance / "secret_key"
@@ -60,8 +73,13 @@ def static_url(filename: str) -> str:
     return url
 
 
-def create_app(test_config: dict | None = None) -> Flask:
-    """Create the app: defaults, then ``<instance>/config.py``, then the environment, then ``test_config``."""
+def create_app(test_config: dict | None = None, *, lazy_db: bool = False) -> Flask:
+    """Create the app: defaults, then ``<instance>/config.py``, then the environment, then ``test_config``.
+
+    Bad settings raise ``settings.SettingsError`` (naming the setting) before anything
+    is written. With ``lazy_db`` (the command line) the database is opened, and
+    migrated under ``AUTO_MIGRATE``, when a command first uses it, not here.
+    """
     instance = (test_config or {}).get("INSTANCE_PATH") or os.environ.get("ANNOTATION_UI_INSTANCE") or str(
         Path(settings.DEFAULTS["DATA_DIR"]) / "annotation_ui")
     app = Flask(__name__, instance_path=str(Path(instance).resolve()), instance_relative_config=True)
@@ -70,6 +88,10 @@ def create_app(test_config: dict | None = None) -> Flask:
     app.config.from_mapping(settings.env_overrides())
     if test_config is not None:
         app.config.from_mapping(test_config)
+    settings.validate(app.config)  # REGION, PORT, DATABASE_URL, CROWD_PLATFORMS: before anything is created
+    from . import proxy
+
+    proxy.check_settings(app.config)  # TRUSTED_PROXIES, TRUSTED_PROXY_HOPS, HSTS_MAX_AGE_S
     if not app.config.get("SECRET_KEY"):
         app.config["SECRET_KEY"] = _secret_key_from_instance(Path(app.instance_path))
     if not app.config.get("DATABASE_URL"):
@@ -78,13 +100,19 @@ def create_app(test_config: dict | None = None) -> Flask:
     if app.config.get("SESSION_COOKIE_SECURE") is None:
         app.config["SESSION_COOKIE_SECURE"] = False
 
-    from .platforms import get_platform
+    from .platforms.base import enabled_platforms
 
-    app.extensions["t2n_platforms"] = {name: get_platform(name, app.config) for name in app.config["PLATFORMS_IN_USE"]}
+    # A platform whose arrivals cannot be verified is left out here (with a warning)
+    # unless ALLOW_UNVERIFIED_ARRIVALS names it.
+    app.extensions["t2n_platforms"] = enabled_platforms(app.config["PLATFORMS_IN_USE"], app.config, log)
+    app.config["PLATFORMS_IN_USE"] = tuple(app.extensions["t2n_platforms"])
 
-    db.init_app(app)
-    if app.config["AUTO_MIGRATE"]:
-        db.upgrade(app.extensions["t2n_db"]["engine"])
+    db.init_app(app, lazy=lazy_db)  # migrates under AUTO_MIGRATE when the engine is made
+
+    from .inputs import BoundedIntConverter
+
+    # Every <int:...> in a URL is range-checked (a huge id is a 404, not an OverflowError).
+    app.url_map.converters["int"] = BoundedIntConverter
 
     from . import admin, api, follow, media, security, worker, cli
 
@@ -98,4 +126,6 @@ def create_app(test_config: dict | None = None) -> Flask:
     app.add_template_global(static_url)
     worker.register_error_pages(app)
     cli.register(app)
+    # Outermost: X-Forwarded-* count only from TRUSTED_PROXIES (request.remote_addr, is_secure).
+    proxy.install(app)
     return app

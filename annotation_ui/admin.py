@@ -14,6 +14,7 @@ import sqlalchemy as sa
 from flask import Blueprint, abort, current_app, redirect, render_template, request, session, url_for
 
 from . import allocation, db, export as export_mod, importer, quality, security
+from .inputs import BadNumber, form_int, parse_int
 from .models import Assignment, Batch, Item, Payment, QualificationAttempt, Submission, Worker, utcnow
 
 bp = Blueprint("admin", __name__, url_prefix="/admin")
@@ -21,31 +22,33 @@ bp = Blueprint("admin", __name__, url_prefix="/admin")
 
 @bp.context_processor  # admin pages only: nothing else renders admin templates
 def _inject():
-    return {"admin_csrf": security.admin_csrf if session.get("admin") else (lambda: "")}
+    return {"admin_csrf": security.admin_csrf if security.admin_signed_in() else (lambda: "")}
 
 
 @bp.route("/login", methods=["GET", "POST"])
 def login():
     error = None
-    wait_s = security.admin_login_wait_s() if request.method == "POST" else 0
-    if wait_s:
-        error = f"Too many wrong passwords from this address. Please wait {wait_s} s and try again."
-        page = render_template("admin/login.html", error=error, enabled=security.admin_enabled())
-        return page, 429, {"Retry-After": str(wait_s)}
+    s = db.session()
     if request.method == "POST":
+        wait_s = security.admin_login_wait_s(s)
+        if wait_s:
+            # The password is not even looked at while the wait lasts (right or wrong).
+            error = (f"Too many wrong passwords. Please wait {wait_s:,} s, then try again; "
+                     "each further wrong password doubles the wait.")
+            page = render_template("admin/login.html", error=error, enabled=security.admin_enabled())
+            return page, 429, {"Retry-After": str(wait_s)}
         if not security.admin_enabled():
             error = "Admin sign-in is off: set ADMIN_PASSWORD in the environment and restart the app."
         elif security.check_admin_password(request.form.get("password")):
-            session.clear()
-            session["admin"] = True
-            session.permanent = False
+            security.clear_admin_login_failures(s)
+            security.start_admin_session(s)
             nxt = request.args.get("next") or ""
             # Only local paths: never an open redirect.
             if not nxt.startswith("/admin") or nxt.startswith("//"):
                 nxt = url_for("admin.dashboard")
             return redirect(nxt, 303)
         else:
-            security.record_admin_login_failure()
+            security.record_admin_login_failure(s)
             error = "That password is not right."
     return render_template("admin/login.html", error=error, enabled=security.admin_enabled()), (401 if error else 200)
 
@@ -53,6 +56,7 @@ def login():
 @bp.post("/logout")
 @security.admin_required
 def logout():
+    security.end_admin_sessions(db.session())  # every copy of the cookie, in every browser
     session.clear()
     return redirect(url_for("admin.login"), 303)
 
@@ -93,14 +97,17 @@ def dashboard():
 def publish():
     cfg = current_app.config
     region = request.values.get("region") or cfg["REGION"]
-    result, error = None, None
+    result, error, status = None, None, 200
     if request.method == "POST":
         try:
-            workers = int(request.form.get("workers_per_item") or cfg["WORKERS_PER_ITEM"])
+            workers = form_int("workers_per_item", label="Workers per item", lo=1, hi=100,
+                               default=int(cfg["WORKERS_PER_ITEM"]))
             kinds = [k for k in ("rank", "describe", "follow") if request.form.get(f"kind_{k}")]
             if not kinds:
                 raise ValueError("Please choose at least one kind of task to publish.")
             result = run_import_publish(db.begin_write(db.session()), region=region, kinds=kinds, workers_per_item=workers)
+        except BadNumber as e:
+            error, status = str(e), 400
         except (ValueError, importer.ImportFilesError) as e:
             db.session().rollback()
             error = str(e)
@@ -111,7 +118,7 @@ def publish():
                     "graph/nodes.parquet", "graph/edges.parquet"):
             files[rel] = (root / rel).exists()
     return render_template("admin/publish.html", region=region, files=files, result=result, error=error,
-                           default_workers=cfg["WORKERS_PER_ITEM"])
+                           default_workers=cfg["WORKERS_PER_ITEM"]), status
 
 
 def run_import_publish(s, *, region: str, kinds: list[str], workers_per_item: int) -> dict:
@@ -222,12 +229,14 @@ def _local(url: str | None) -> bool:
 def reject(sid: int):
     s = db.session()
     sub = s.get(Submission, sid) or abort(404)
-    feedback = quality.clean(request.form.get("feedback"))
-    if len(feedback) < 10 or len(feedback) > 2000:
+    # Checked as cleaned (NFC, trimmed) and stored exactly as checked.
+    feedback, problem = quality.check_field(request.form.get("feedback"), label="the feedback", min_chars=10,
+                                            max_chars=2000)
+    if problem:
         v = _view(s, sub)
         return render_template("admin/submission.html", v=v, worker=s.get(Worker, sub.worker_id), feedback=feedback,
                                reject_error="Please write feedback for the worker (10 to 2,000 characters): "
-                                            "say what was wrong, so they can do better."), 422
+                                            f"say what was wrong, so they can do better. {problem}"), 422
     db.begin_write(s)
     res = s.execute(sa.update(Submission).where(Submission.id == sub.id, Submission.review == "pending")
                     .values(review="rejected", feedback=feedback, reviewed_at=utcnow())
@@ -261,10 +270,13 @@ def workers():
 @bp.post("/workers/<path:wid>/block")
 @security.admin_required
 def block(wid: str):
+    reason, problem = quality.check_field(request.form.get("reason"), label="the reason", max_chars=500)
+    if problem:
+        abort(400, description=problem)
+    reason = reason or None
     s = db.session()
     db.begin_write(s)
     w = s.get(Worker, wid) or abort(404)
-    reason = quality.clean(request.form.get("reason"))[:500] or None
     w.blocked = True
     w.blocked_reason = reason
     s.commit()
@@ -298,18 +310,41 @@ def approve_rest(wid: str):
 @bp.route("/invite", methods=["GET", "POST"])
 @security.admin_required
 def invite():
-    from .platforms import invite_url
+    from . import invites
 
+    cfg = current_app.config
+    s = db.session()
     links, error = [], None
+    default_days = max(1, int(cfg["INVITE_MAX_AGE_S"]) // 86400)
     if request.method == "POST":
         ids = [x.strip() for x in (request.form.get("workers") or "").replace(",", "\n").splitlines() if x.strip()]
         base = request.host_url.rstrip("/")
         try:
-            links = [(w, invite_url(base, w, current_app.config["SECRET_KEY"])) for w in ids[:500]]
-        except ValueError as e:
-            error = str(e)
-    return render_template("admin/invite.html", links=links, error=error,
-                           selfhosted="selfhosted" in current_app.config["PLATFORMS_IN_USE"])
+            days = parse_int(request.form.get("days"), label="Valid for (days)", lo=1, hi=365,
+                                    default=default_days)
+            db.begin_write(s)
+            links = [(w, invites.issue(s, base, w, max_age_s=days * 86400)[1]) for w in ids[:500]]
+            s.commit()
+        except (ValueError, BadNumber) as e:
+            s.rollback()
+            links, error = [], str(e)
+    return render_template("admin/invite.html", links=links, error=error, message=request.args.get("msg"),
+                           issued=invites.recent(s), now=utcnow(), default_days=default_days,
+                           selfhosted="selfhosted" in cfg["PLATFORMS_IN_USE"]), (400 if error else 200)
+
+
+@bp.post("/invite/<iid>/revoke")
+@security.admin_required
+def revoke_invite(iid: str):
+    from . import invites
+    from .models import Invite
+
+    s = db.session()
+    if len(iid) > 32 or s.get(Invite, iid) is None:
+        abort(404, description="There is no such invite.")
+    invites.revoke(s, invite_id=iid)
+    return redirect(url_for("admin.invite", msg=f"Invite {iid} was revoked: its link and the tasks opened "
+                                                 "from it stop working."), 303)
 
 
 # -- payments -----------------------------------------------------------------------
@@ -360,10 +395,11 @@ def ledger():
 def bonus(wid: str):
     s = db.session()
     s.get(Worker, wid) or abort(404)
-    cents = int(request.form.get("cents") or 0)
-    if not 1 <= cents <= 10_000:
-        abort(400, description="A bonus must be between 1 and 10,000 cents.")
-    note = quality.clean(request.form.get("note"))[:500] or "top-up to the target hourly rate"
+    cents = form_int("cents", label="A bonus (in cents)", lo=1, hi=10_000)
+    note, problem = quality.check_field(request.form.get("note"), label="the note", max_chars=500)
+    if problem:
+        abort(400, description=problem)
+    note = note or "top-up to the target hourly rate"
     db.begin_write(s)
     s.add(Payment(worker_id=wid, kind="bonus", amount_cents=cents, note=note))
     s.commit()
@@ -384,9 +420,9 @@ def mark_paid(wid: str):
 @bp.post("/gold")
 @security.admin_required
 def gold():
+    min_votes = form_int("min_votes", label="Votes needed", lo=1, hi=1000, default=3)
     s = db.begin_write(db.session())
-    n = importer.gold_from_consensus(s, region=current_app.config["REGION"],
-                                     min_votes=int(request.form.get("min_votes") or 3))
+    n = importer.gold_from_consensus(s, region=current_app.config["REGION"], min_votes=min_votes)
     s.commit()
     return render_template("worker/message.html", title="Gold pairs",
                            message=f"Added {n:,} gold pairs from unanimous approved judgements.", admin=True)
@@ -395,11 +431,19 @@ def gold():
 @bp.post("/export")
 @security.admin_required
 def export():
-    out = Path(current_app.config["DATA_DIR"]) / current_app.config["REGION"] / "crowd"
-    counts = export_mod.export(db.session(), out)
+    """Write an export into a fresh dated folder under ``data/<region>/crowd/exports/``.
+
+    Never into ``crowd/`` itself: its ``judgements.jsonl`` and ``descriptions.jsonl``
+    are pipeline inputs (the ranker's, the curation's) that only ``make`` replaces.
+    """
+    region = current_app.config["REGION"]
+    root = Path(current_app.config["DATA_DIR"]) / region / "crowd" / "exports"
+    try:
+        out, counts = export_mod.export_to_new_folder(db.session(), root, region=region)
+    except export_mod.NothingToExport as e:
+        return render_template("worker/message.html", title="Nothing exported", message=str(e), admin=True), 409
     return render_template("worker/message.html", title="Exported",
                            message=f"Wrote {counts['judgements']:,} judgements, {counts['descriptions']:,} "
-                                   f"descriptions and {counts['follows']:,} follows (with the Human row) to {out}.",
+                                   f"descriptions and {counts['follows']:,} follows (with the Human row) to {out}. "
+                                   "The pipeline's own crowd/ files were left as they were.",
                            admin=True)
-
-

@@ -46,14 +46,22 @@ def _available(now, a=Assignment):
     return sa.or_(a.status == _OPEN, sa.and_(a.status == _LEASED, a.lease_expires_at < now))
 
 
-def active_lease(s: Session, worker_id: str, kind: str, now: dt.datetime | None = None) -> Assignment | None:
+_ANY = object()
+
+
+def active_lease(s: Session, worker_id: str, kind: str, now: dt.datetime | None = None, *,
+                 external_assignment_id=_ANY) -> Assignment | None:
     """Return the lease of ``kind`` the worker still holds, if any (so a reload resumes it).
 
     A lease that ran out but was not handed to anyone else is still the worker's.
+    With ``external_assignment_id``, only a lease taken under that platform session
+    (Prolific session, MTurk assignment; None for self-hosted) counts.
     """
-    aid = s.scalar(sa.select(Assignment.id).where(
+    q = sa.select(Assignment.id).where(
         Assignment.worker_id == worker_id, Assignment.kind == kind, Assignment.status == "leased")
-        .order_by(Assignment.leased_at).limit(1))
+    if external_assignment_id is not _ANY:
+        q = q.where(Assignment.external_assignment_id.is_not_distinct_from(external_assignment_id))
+    aid = s.scalar(q.order_by(Assignment.leased_at).limit(1))
     return s.get(Assignment, aid) if aid is not None else None
 
 
@@ -69,7 +77,8 @@ def claim(s: Session, worker_id: str, kind: str, *, lease_s: int, batch_id: int 
     Items the worker already holds or did are never offered. Commits.
     """
     now = now or utcnow()
-    held = active_lease(s, worker_id, kind, now)
+    # A lease held under another platform session is not offered back (see active_lease).
+    held = active_lease(s, worker_id, kind, now, external_assignment_id=external_assignment_id)
     if held is not None and extend(s, held.id, worker_id, lease_s=lease_s, now=now):
         return s.get(Assignment, held.id, populate_existing=True)
     params = {"p_worker": worker_id, "p_kind": kind, "p_now": now, "p_batch": batch_id,

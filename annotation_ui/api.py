@@ -21,12 +21,42 @@ def json_response(obj, status: int = 200) -> Response:
     return Response(htmlsafe_json_dumps(obj), status=status, mimetype="application/json")
 
 
+_SCHEMA_HEAD: list[str] = []
+
+
+def _schema_head() -> str:
+    """The newest migration of this code (read from migrations/ once per process)."""
+    if not _SCHEMA_HEAD:
+        from alembic.script import ScriptDirectory
+
+        _SCHEMA_HEAD.append(ScriptDirectory(str(db.MIGRATIONS_DIR)).get_current_head())
+    return _SCHEMA_HEAD[0]
+
+
 @bp.get("/health")
 def health():
+    """Liveness and readiness, for the proxy, systemd's start-up check and uptime monitors.
+
+    200 ``{"status": "ok"}`` only when the database answers and its schema is this
+    code's newest migration; otherwise 503 with ``status: error`` and either
+    ``database: unreachable`` or ``migrations: behind`` (run ``python -m annotation_ui
+    db upgrade``) with the two revisions.
+    """
+    s = db.session()
     try:
-        db.session().execute(sa.text("SELECT 1"))
+        s.execute(sa.text("SELECT 1"))
     except sa.exc.SQLAlchemyError:
+        s.rollback()
         return json_response({"status": "error", "database": "unreachable"}, 503)
+    try:
+        rev = s.execute(sa.text("SELECT version_num FROM alembic_version")).scalar()
+    except sa.exc.SQLAlchemyError:  # no schema at all
+        s.rollback()
+        rev = None
+    head = _schema_head()
+    if rev != head:
+        return json_response({"status": "error", "database": "ok", "migrations": "behind",
+                              "revision": rev, "head": head}, 503)
     return json_response({"status": "ok"})
 
 
@@ -38,8 +68,8 @@ def heartbeat(ticket: str, aid: str):
         abort(403, description="This link has expired.")
     s = db.session()
     a = s.get(Assignment, aid) if len(aid) <= 32 else None
-    if a is None or a.worker_id != data["w"]:
-        abort(404, description="No such task.")
+    if a is None or a.worker_id != data["w"] or (a.external_assignment_id or None) != (data.get("ea") or None):
+        abort(404, description="No such task.")  # another worker's, or taken under another platform session
     try:
         security.check_csrf(request.headers.get("X-CSRF-Token"), "task", a.id, data["w"])
     except security.CSRFError:

@@ -10,13 +10,15 @@
 - ``export --out DIR [--region NAME]``.
 - ``recount-followers [--region NAME]``: redo every description's "followers failed" flag
   (after a change of ``FOLLOW_FLAG_MIN_FOLLOWERS``).
-- ``invite WORKER_ID...``: print self-hosted invite links.
+- ``invite WORKER_ID... [--days N]``: print self-hosted invite links (recorded, expiring);
+  ``revoke-invite ID_OR_LINK... | --worker ID`` revokes them; ``rotate-secret`` ends them all.
 - ``reconcile --platform prolific|mturk [--task ID...]``: check stored answers against the
   platform's submissions and flag those that do not hold up (``annotation_ui.reconcile``).
 """
 
 from __future__ import annotations
 
+import logging
 import secrets
 import sys
 
@@ -24,22 +26,69 @@ import click
 import sqlalchemy as sa
 from flask import current_app
 from flask.cli import AppGroup
+from werkzeug.serving import WSGIRequestHandler
 
 from . import db, export as export_mod, importer
+
+
+class _NoServerHeader(WSGIRequestHandler):
+    """werkzeug's request handler without the ``Server: Werkzeug/... Python/...`` header (it names versions)."""
+
+    def send_header(self, keyword, value):
+        if keyword.lower() != "server":
+            super().send_header(keyword, value)
 
 
 def _session():
     return current_app.extensions["t2n_db"]["sessionmaker"]()
 
 
+class RegionName(click.ParamType):
+    """A ``--region``: a region folder name (``importer.REGION_RE``), checked before any app or database exists."""
+
+    name = "region"
+
+    def convert(self, value, param, ctx):
+        if value is None or (isinstance(value, str) and importer.REGION_RE.fullmatch(value)):
+            return value
+        self.fail(f"{value!r} is not a region name: use 1-64 lower-case letters, digits, '-' and '_' "
+                  "(a folder under the data folder).", param, ctx)
+
+
+REGION_NAME = RegionName()
+WORKERS = click.IntRange(1, 100)
+
+
+def _fail(message: str) -> None:
+    """One line on stderr and exit status 2 (a problem the user can fix)."""
+    click.echo(f"error: {message}", err=True)
+    sys.exit(2)
+
+
+def _require_database() -> None:
+    """Refuse to make a new, empty SQLite database for a command that only reads or adds to one.
+
+    (A typo in ``--region`` picks ``data/<typo>/crowd/annotations.db``.)
+    """
+    url = sa.engine.make_url(current_app.config["DATABASE_URL"])
+    if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
+        from pathlib import Path
+
+        if not Path(url.database).exists():
+            _fail(f"there is no database at {url.database!r}; import the region first (python -m annotation_ui "
+                  f"import --region {current_app.config['REGION']}), or set DATABASE_URL or REGION.")
+
+
 def import_and_publish(region: str, *, publish: bool, workers: int | None) -> dict:
     cfg = current_app.config
+    # Every file is read and checked before the database is opened: a bad file leaves no database behind.
+    files = importer.read_region(cfg["DATA_DIR"], region, qual_subroutes=int(cfg["QUAL_ROUTE_SUBROUTES"]))
     s = _session()
     try:
-        rep = importer.import_region(s, cfg["DATA_DIR"], region, qual_subroutes=int(cfg["QUAL_ROUTE_SUBROUTES"]))
+        rep = importer.import_region(s, cfg["DATA_DIR"], region, files=files)
         lines = [rep.summary()] + rep.problems
         if publish:
-            n = int(workers or cfg["WORKERS_PER_ITEM"])
+            n = int(workers if workers is not None else cfg["WORKERS_PER_ITEM"])
             for kind in ("rank", "describe"):
                 reward = int(cfg["REWARD_RANK_CENTS"] if kind == "rank" else cfg["REWARD_DESCRIBE_CENTS"])
                 batch, k = importer.publish(s, region=region, kind=kind, workers_per_item=n, reward_cents=reward)
@@ -81,14 +130,15 @@ def register(app) -> None:
     @dbg.command("current")
     def current_cmd():
         """Print the schema revision."""
+        _require_database()
         click.echo(db.current_revision(db.engine()) or "(empty)")
 
     app.cli.add_command(dbg)
 
     @app.cli.command("import")
-    @click.option("--region", default=None, help="region name (default: REGION)")
+    @click.option("--region", type=REGION_NAME, default=None, help="region name (default: REGION)")
     @click.option("--publish/--no-publish", default=True, help="also create assignments")
-    @click.option("--workers", type=int, default=None, help="workers per item (default WORKERS_PER_ITEM)")
+    @click.option("--workers", type=WORKERS, default=None, help="workers per item, 1-100 (default WORKERS_PER_ITEM)")
     def import_cmd(region, publish, workers):
         """Import pairs/tasks.jsonl and landmarks.jsonl of a region into the database."""
         region = region or current_app.config["REGION"]
@@ -102,9 +152,9 @@ def register(app) -> None:
 
     @app.cli.command("publish")
     @click.option("--kind", type=click.Choice(["rank", "describe", "follow"]), required=True)
-    @click.option("--region", default=None)
-    @click.option("--workers", type=int, default=None,
-                  help="workers per item (default WORKERS_PER_ITEM; FOLLOWERS_PER_ITEM for follow)")
+    @click.option("--region", type=REGION_NAME, default=None)
+    @click.option("--workers", type=WORKERS, default=None,
+                  help="workers per item, 1-100 (default WORKERS_PER_ITEM; FOLLOWERS_PER_ITEM for follow)")
     @click.option("--release", "release_dir", default=None, type=click.Path(file_okay=False, exists=True),
                   help="follow: make the items from this release's instructions instead of the stored descriptions")
     @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test"]),
@@ -115,12 +165,14 @@ def register(app) -> None:
         """Give every item of KIND at least N worker slots."""
         cfg = current_app.config
         region = region or cfg["REGION"]
+        _require_database()
         s = _session()
         try:
             if kind == "follow":
                 click.echo(make_follow_items(s, region, release_dir=release_dir, split=split,
                                              levels=tuple(int(x) for x in levels) or (4,)))
-            n = int(workers or (cfg["FOLLOWERS_PER_ITEM"] if kind == "follow" else cfg["WORKERS_PER_ITEM"]))
+            n = int(workers if workers is not None else
+                    (cfg["FOLLOWERS_PER_ITEM"] if kind == "follow" else cfg["WORKERS_PER_ITEM"]))
             batch, k = importer.publish(s, region=region, kind=kind, workers_per_item=n, reward_cents=reward_for(kind))
             s.commit()
         except (importer.ImportFilesError, ValueError, FileNotFoundError) as e:
@@ -132,10 +184,11 @@ def register(app) -> None:
         click.echo(f"Published {k:,} new {kind} assignments (batch {batch.id}).")
 
     @app.cli.command("gold-from-consensus")
-    @click.option("--region", default=None)
-    @click.option("--min-votes", type=int, default=3, show_default=True)
+    @click.option("--region", type=REGION_NAME, default=None)
+    @click.option("--min-votes", type=click.IntRange(1, 1000), default=3, show_default=True)
     def gold_cmd(region, min_votes):
         """Make qualification gold pairs from unanimous approved judgements."""
+        _require_database()
         s = _session()
         try:
             n = importer.gold_from_consensus(s, region=region or current_app.config["REGION"], min_votes=min_votes)
@@ -145,7 +198,7 @@ def register(app) -> None:
         click.echo(f"Added {n:,} gold pairs.")
 
     @app.cli.command("recount-followers")
-    @click.option("--region", default=None, help="only this region's follow items")
+    @click.option("--region", type=REGION_NAME, default=None, help="only this region's follow items")
     def recount_cmd(region):
         """Recount every description's followers and redo its "followers failed" flag.
 
@@ -154,6 +207,7 @@ def register(app) -> None:
         """
         from .follow import recount_all_followers
 
+        _require_database()
         s = _session()
         try:
             n, failed = recount_all_followers(s, region=region)
@@ -163,16 +217,27 @@ def register(app) -> None:
 
     @app.cli.command("export")
     @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
-    @click.option("--region", default=None, help="only this region's items")
+    @click.option("--region", type=REGION_NAME, default=None, help="only this region's items")
     def export_cmd(out_dir, region):
-        """Write judgements.jsonl and descriptions.jsonl into DIR (atomically)."""
+        """Write judgements.jsonl, descriptions.jsonl and follows.jsonl into DIR (each atomically).
+
+        A kind the database holds none of is not written, so an existing file of
+        that name (say the simulated crowd's judgements) is kept; with nothing at
+        all to export, nothing is written and the command exits with 2.
+        """
+        _require_database()
         s = _session()
         try:
             counts = export_mod.export(s, out_dir, region=region)
+        except export_mod.NothingToExport as e:
+            click.echo(f"error: {e}", err=True)
+            sys.exit(2)
         finally:
             s.close()
         click.echo(f"Wrote {counts['judgements']:,} judgements, {counts['descriptions']:,} descriptions and "
                    f"{counts['follows']:,} follows (and the Human row, follows_summary.json) to {out_dir}.")
+        if counts["skipped"]:
+            click.echo(f"The database holds none for {', '.join(counts['skipped'])}: left as they were in {out_dir}.")
 
     @app.cli.command("reconcile")
     @click.option("--platform", type=click.Choice(["prolific", "mturk"]), required=True)
@@ -184,6 +249,7 @@ def register(app) -> None:
         from . import reconcile as rec
         from .platforms.base import PlatformConfigError
 
+        _require_database()
         s = _session()
         try:
             ids = list(task_ids) or rec.task_ids_of(s, platform)
@@ -209,18 +275,90 @@ def register(app) -> None:
     @app.cli.command("invite")
     @click.argument("worker_ids", nargs=-1, required=True)
     @click.option("--base-url", default=None, help="default http://HOST:PORT")
-    def invite_cmd(worker_ids, base_url):
-        """Print a self-hosted invite link per worker id."""
-        from .platforms import invite_url
+    @click.option("--days", type=click.IntRange(1, 365), default=None,
+                  help="days the links stay valid (default INVITE_MAX_AGE_S, 14 days)")
+    def invite_cmd(worker_ids, base_url, days):
+        """Print a self-hosted invite link per worker id (recorded, so each can be revoked)."""
+        from . import invites
 
         cfg = current_app.config
         base = base_url or f"http://{cfg['HOST']}:{cfg['PORT']}"
-        for w in worker_ids:
-            click.echo(invite_url(base, w, cfg["SECRET_KEY"]))
+        s = _session()
+        try:
+            db.begin_write(s)
+            made = [invites.issue(s, base, w, max_age_s=days * 86400 if days else None) for w in worker_ids]
+            s.commit()
+        except ValueError as e:
+            s.rollback()
+            click.echo(f"error: {e}", err=True)
+            sys.exit(2)
+        finally:
+            s.close()
+        for _, link in made:
+            click.echo(link)
+        n = len(made)
+        click.echo(f"{n:,} invite{'s' if n != 1 else ''}, valid for {days or current_app.config['INVITE_MAX_AGE_S'] // 86400:,} "
+                   "days; `revoke-invite LINK` withdraws one.", err=True)
+
+    @app.cli.command("revoke-invite")
+    @click.argument("invites_or_links", nargs=-1)
+    @click.option("--worker", "worker_ids", multiple=True, help="revoke every recorded invite of this worker id")
+    def revoke_invite_cmd(invites_or_links, worker_ids):
+        """Revoke invites, by invite id (as `invite` printed it) or by the whole link.
+
+        The link stops letting anyone in, and the tasks opened from it stop working
+        (within INVITE_REVOCATION_CHECK_S). The worker is not blocked: send them a new
+        link. To revoke every invite at once, run `rotate-secret`.
+        """
+        from . import invites
+        from .models import Invite
+        from .platforms.selfhosted import INVITE_ID_RE, invite_id_of
+
+        if not invites_or_links and not worker_ids:
+            click.echo("error: name invite ids or links to revoke, or --worker WORKER_ID.", err=True)
+            sys.exit(2)
+        s = _session()
+        try:
+            n = 0
+            for x in invites_or_links:
+                got = invite_id_of(x, current_app.config["SECRET_KEY"])
+                if got is None and INVITE_ID_RE.fullmatch(x) and s.get(Invite, x) is not None:
+                    got = (None, x)
+                if got is None:
+                    click.echo(f"error: {x[:60]!r} is neither a recorded invite id nor an invite link signed by this "
+                               "app's SECRET_KEY; nothing was revoked.", err=True)
+                    sys.exit(2)
+                n += invites.revoke(s, invite_id=got[1], worker_id=got[0])
+            for w in worker_ids:
+                n += invites.revoke(s, worker_id=w)
+        finally:
+            s.close()
+        click.echo(f"Revoked {n:,} invite{'s' if n != 1 else ''}.")
+
+    @app.cli.command("rotate-secret")
+    @click.option("--yes", is_flag=True, help="do it without asking")
+    def rotate_secret_cmd(yes):
+        """Make a new SECRET_KEY in the instance folder: every invite link, worker ticket and admin session ends.
+
+        Prolific and MTurk workers simply open the study again from the platform;
+        self-hosted workers need new invite links. Restart the app afterwards.
+        """
+        import os
+
+        from . import write_secret_key
+
+        if os.environ.get("SECRET_KEY"):
+            click.echo("error: SECRET_KEY comes from the environment; set a new value there and restart the app.",
+                       err=True)
+            sys.exit(2)
+        if not yes:
+            click.confirm("Every invite link, worker link and admin session will stop working. Go on?", abort=True)
+        path = write_secret_key(current_app.instance_path)
+        click.echo(f"Wrote a new secret key to {path}; restart the app for it to take effect.")
 
     @app.cli.command("serve")
     @click.option("--host", default=None)
-    @click.option("--port", type=int, default=None)
+    @click.option("--port", type=click.IntRange(1, 65535), default=None)
     @click.option("--import/--no-import", "do_import", default=True,
                   help="import and publish REGION first when the database has no tasks")
     def serve_cmd(host, port, do_import):
@@ -231,6 +369,7 @@ def register(app) -> None:
         cfg = current_app.config
         host = host or cfg["HOST"]
         port = port or int(cfg["PORT"])
+        db.engine()  # open (and migrate) the database now, not on the first request
         if do_import:
             s = _session()
             n = s.scalar(sa.select(sa.func.count()).select_from(Item))
@@ -248,4 +387,10 @@ def register(app) -> None:
         if "selfhosted" in cfg["PLATFORMS_IN_USE"]:
             click.echo(f"Try it as a worker: {invite_url(base, 'demo-worker', cfg['SECRET_KEY'])}")
         click.echo(f"Requester pages: {base}/admin/")
-        current_app.run(host=host, port=port, threaded=True, debug=False, use_reloader=False)
+        from .security import redact_url_filter
+
+        # Worker URLs and invite links are bearer keys: the request log shows them redacted.
+        logging.getLogger("werkzeug").addFilter(redact_url_filter)
+        current_app.logger.addFilter(redact_url_filter)  # "Exception on /w/<ticket>/..." lines too
+        current_app.run(host=host, port=port, threaded=True, debug=False, use_reloader=False,
+                        request_handler=_NoServerHeader)

@@ -167,12 +167,44 @@ def _release_gate(session, transaction) -> None:
             gate.release()
 
 
-def init_app(app: Flask) -> None:
-    """Attach an engine and session factory to ``app``; close sessions after requests."""
-    engine = make_engine(app.config["DATABASE_URL"], busy_timeout_ms=app.config["SQLITE_BUSY_TIMEOUT_MS"])
-    maker = sessionmaker(engine, expire_on_commit=False)
-    sa.event.listen(maker, "after_transaction_end", _release_gate)
-    app.extensions["t2n_db"] = {"engine": engine, "sessionmaker": maker}
+class _AppDatabase(dict):
+    """``app.extensions["t2n_db"]``: ``engine`` and ``sessionmaker``, made (and migrated) on first use.
+
+    Making the engine creates a SQLite file and its folder, and ``AUTO_MIGRATE``
+    writes the schema; a command that fails its checks first, or ``--help``,
+    must leave no database behind, so nothing is made until a key is read.
+    """
+
+    def __init__(self, config):
+        super().__init__()
+        self._config = config
+        self._lock = threading.Lock()
+
+    def __missing__(self, key):
+        if key not in ("engine", "sessionmaker"):
+            raise KeyError(key)
+        with self._lock:
+            if "sessionmaker" not in self:
+                cfg = self._config
+                engine = make_engine(cfg["DATABASE_URL"], busy_timeout_ms=cfg["SQLITE_BUSY_TIMEOUT_MS"])
+                if cfg.get("AUTO_MIGRATE"):
+                    upgrade(engine)
+                maker = sessionmaker(engine, expire_on_commit=False)
+                sa.event.listen(maker, "after_transaction_end", _release_gate)
+                dict.__setitem__(self, "engine", engine)
+                dict.__setitem__(self, "sessionmaker", maker)
+        return dict.__getitem__(self, key)
+
+
+def init_app(app: Flask, *, lazy: bool = False) -> None:
+    """Attach an engine and session factory to ``app`` (made now, or on first use when ``lazy``).
+
+    Under ``AUTO_MIGRATE`` the schema is upgraded when the engine is made. Sessions
+    are closed after requests.
+    """
+    app.extensions["t2n_db"] = _AppDatabase(app.config)
+    if not lazy:
+        app.extensions["t2n_db"]["engine"]
     app.teardown_appcontext(close_session)
 
 

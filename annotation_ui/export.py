@@ -9,13 +9,17 @@ curation stage can decide (the Human row leaves rejected walks out).
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from pipeline._io import write_jsonl
+from pipeline._io import write_json, write_jsonl
 
 from .models import Assignment, Item, Submission, Worker
 
@@ -96,17 +100,85 @@ def follows_summary(records: list[dict]) -> dict:
                     "never from people."}
 
 
-def export(s: Session, out_dir: str | Path, *, region: str | None = None) -> dict[str, int]:
-    """Write ``judgements.jsonl``, ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json``; return the counts."""
-    from pipeline._io import write_json
+class NothingToExport(ValueError):
+    """The database holds nothing to export; the message says so, and nothing was written."""
 
+
+FILES = {"judgements": "judgements.jsonl", "descriptions": "descriptions.jsonl", "follows": "follows.jsonl"}
+
+
+def _records(s: Session, region: str | None) -> dict[str, list[dict]]:
+    recs = {"judgements": list(judgement_records(s, region)), "descriptions": list(description_records(s, region)),
+            "follows": list(follow_records(s, region))}
+    s.rollback()
+    if not any(recs.values()):
+        where = f" of region {region!r}" if region else ""
+        msg = (f"The database holds no judgements, descriptions or follows{where} yet, so nothing was exported "
+               "and no file was written.")
+        raise NothingToExport(msg)
+    return recs
+
+
+def _holds_data(path: Path) -> bool:
+    return path.exists() and path.stat().st_size > 0
+
+
+def _write(out: Path, recs: dict[str, list[dict]], *, write_empty: bool) -> dict[str, int]:
+    """Write each kind's file; an empty kind is written only where no file with data is (or ``write_empty``)."""
+    counts: dict = {"skipped": []}
+    for kind, name in FILES.items():
+        counts[kind] = len(recs[kind])
+        if recs[kind] or write_empty or not _holds_data(out / name):
+            write_jsonl(out / name, recs[kind])
+        else:
+            counts["skipped"].append(name)
+    if "follows.jsonl" not in counts["skipped"]:
+        write_json(out / "follows_summary.json", follows_summary(recs["follows"]))
+    return counts
+
+
+def export(s: Session, out_dir: str | Path, *, region: str | None = None, write_empty: bool = False) -> dict[str, int]:
+    """Write ``judgements.jsonl``, ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json``; return the counts.
+
+    Each file is written atomically. A kind the database holds none of never
+    replaces a file that holds data (say the simulated crowd's judgements, the
+    ranker's input): that file is kept and named in ``counts["skipped"]``
+    (``write_empty=True`` writes it empty all the same). When there is nothing at
+    all, ``NothingToExport`` is raised before anything is created.
+    """
+    recs = _records(s, region)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    nj = write_jsonl(out / "judgements.jsonl", judgement_records(s, region))
-    nd = write_jsonl(out / "descriptions.jsonl", description_records(s, region))
-    follows = list(follow_records(s, region))
-    nf = write_jsonl(out / "follows.jsonl", follows)
-    write_json(out / "follows_summary.json", follows_summary(follows))
-    s.rollback()
-    log.info("Exported %s judgements, %s descriptions and %s follows to %s", f"{nj:,}", f"{nd:,}", f"{nf:,}", out)
-    return {"judgements": nj, "descriptions": nd, "follows": nf}
+    counts = _write(out, recs, write_empty=write_empty)
+    log.info("Exported %s judgements, %s descriptions and %s follows to %s", f"{counts['judgements']:,}",
+             f"{counts['descriptions']:,}", f"{counts['follows']:,}", out)
+    return counts
+
+
+def export_to_new_folder(s: Session, root: str | Path, *, region: str | None = None) -> tuple[Path, dict[str, int]]:
+    """Export into a new folder ``root/<UTC time>`` (made whole, then renamed into place); return it and the counts."""
+    recs = _records(s, region)
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{stamp}-", dir=root))
+    try:
+        counts = _write(tmp, recs, write_empty=True)
+        for n in range(1000):
+            final = root / (stamp if n == 0 else f"{stamp}-{n}")
+            try:
+                os.rename(tmp, final)  # fails when final exists (a non-empty directory)
+            except OSError:
+                if not final.exists():
+                    raise
+                continue
+            break
+        else:
+            msg = f"Could not find a free export folder name under {root}."
+            raise RuntimeError(msg)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("Exported %s judgements, %s descriptions and %s follows to %s", f"{counts['judgements']:,}",
+             f"{counts['descriptions']:,}", f"{counts['follows']:,}", final)
+    return final, counts

@@ -125,7 +125,7 @@ def _wants_json() -> bool:
 
 def _own(aid: str) -> Assignment:
     a = db.session().get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
-    if a is None or a.worker_id != g.worker.id or a.kind != "follow":
+    if a is None or a.worker_id != g.worker.id or a.kind != "follow" or not worker.bound_to_this_arrival(a):
         abort(404, description="There is no such task for you. It may have been given to another worker.")
     return a
 
@@ -212,6 +212,9 @@ def preview_page():
 
 @bp.get("/follow/preview/<int:item_id>.jpg")
 def preview_view(item_id: int):
+    """The start view of a follow item for MTurk's preview (no login): served only while MTurk is in use."""
+    if "mturk" not in current_app.extensions["t2n_platforms"]:
+        abort(404, description="There is no such image.")
     item = db.session().get(Item, item_id)
     if item is None or item.kind != "follow":
         abort(404, description="There is no such image.")
@@ -524,7 +527,7 @@ def home_offer(s, w, now) -> dict | None:
     if s.scalar(sa.select(Assignment.id).where(Assignment.kind == "follow", Assignment.batch_id.is_not(None))
                 .limit(1)) is None:
         return None
-    held = allocation.active_lease(s, w.id, "follow")
+    held = allocation.active_lease(s, w.id, "follow", external_assignment_id=g.ticket_data.get("ea"))
     return {"n": allocation.items_remaining(s, w.id, "follow", now), "held": held,
             "pay": current_app.config["REWARD_FOLLOW_CENTS"],
             "return_csrf": security.csrf_token("task", held.id, w.id) if held is not None else None}

@@ -64,17 +64,6 @@ def new_id(prefix: str) -> str:
     return prefix + secrets.token_hex(8)
 
 
-def _read_jsonl(path: Path) -> list[dict]:
-    """Read a pipeline JSONL artifact; a bad line becomes an ImportFilesError naming file and line."""
-    from pipeline._errors import InputFileError
-    from pipeline._io import read_jsonl
-
-    try:
-        return read_jsonl(path)
-    except InputFileError as e:
-        raise ImportFilesError(str(e)) from e
-
-
 def street_names_from_edges(edges) -> list[str]:
     """Return the distinct street names (OSM ``name``; ``;`` separates several)."""
     names: set[str] = set()
@@ -205,28 +194,192 @@ def _upsert_item(s: Session, known: dict[tuple[str, str], Item], region: str, ki
     return item
 
 
-def import_region(s: Session, data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -> ImportReport:
-    """Load ``data/<region>/`` artifacts into items (idempotent); the caller commits."""
-    import pandas as pd
-
+def check_region_files(data_dir: str | Path, region: str) -> Path:
+    """Check the region's name and that it has tasks to import; return its folder (nothing is read or made)."""
     check_region_name(region)
     root = Path(data_dir) / region
-    rep = ImportReport(region=region)
     tasks_path = root / "pairs" / "tasks.jsonl"
     lm_path = root / "landmarks.jsonl"
     if not tasks_path.exists() and not lm_path.exists():
         msg = (f"Region {region!r} has neither {str(tasks_path)!r} nor {str(lm_path)!r}; "
                f"run the pipeline (`make demo` or the pairs and landmarks stages) first.")
         raise ImportFilesError(msg)
+    return root
+
+
+def _jsonl_records(path: Path, remedy: str) -> list[tuple[int, object]]:
+    """Read a JSONL artifact as ``(line number, value)``; a bad line is an ImportFilesError naming file and line."""
+    import json
+
+    out = []
+    try:
+        with open(path, encoding="utf-8") as fh:
+            for i, line in enumerate(fh, 1):
+                line = line.strip()
+                if not line:
+                    continue
+                try:
+                    out.append((i, json.loads(line)))
+                except json.JSONDecodeError as e:
+                    msg = f"{str(path)!r} line {i} is not valid JSON ({e.msg}); {remedy}."
+                    raise ImportFilesError(msg) from e
+    except UnicodeDecodeError as e:
+        raise ImportFilesError(f"{str(path)!r} is not UTF-8 text; {remedy}.") from e
+    except OSError as e:
+        raise ImportFilesError(f"{str(path)!r} cannot be read ({e.strerror or e}); {remedy}.") from e
+    return out
+
+
+def _read_parquet(path: Path, columns: tuple[str, ...], remedy: str):
+    """Read a Parquet artifact that must have ``columns``; anything else is an ImportFilesError naming the file."""
+    import pandas as pd
+
+    try:
+        df = pd.read_parquet(path)
+    except Exception as e:  # pyarrow raises its own (ArrowInvalid, ...) for a file that is not Parquet
+        raise ImportFilesError(f"{str(path)!r} is not a readable Parquet file ({type(e).__name__}); {remedy}.") from e
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise ImportFilesError(f"{str(path)!r} has no column {', '.join(map(repr, missing))}; {remedy}.")
+    return df
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check_pair(t, where: str) -> None:
+    remedy = "regenerate it (the pairs stage: make pairs)"
+    if not isinstance(t, dict):
+        raise ImportFilesError(f"{where} is not a JSON object (a pair with pair_id, path_a and path_b); {remedy}.")
+    pid = t.get("pair_id")
+    if not isinstance(pid, str) or not pid.strip() or len(pid) > 200:
+        raise ImportFilesError(f"{where} has no pair_id (a text of 1-200 characters); {remedy}.")
+    for k in ("path_a", "path_b"):
+        if not isinstance(t.get(k), str) or not t[k]:
+            raise ImportFilesError(f"{where} (pair {pid!r}) has no {k} (the image's path under panos/); {remedy}.")
+    reg = t.get("region")
+    if reg is not None and not (isinstance(reg, str) and REGION_RE.fullmatch(reg)):
+        raise ImportFilesError(f"{where} (pair {pid!r}) has region {reg!r}, which is not a region name; {remedy}.")
+
+
+def _check_route(rec, where: str, n_nodes: int) -> None:
+    remedy = "regenerate it (the landmarks stage: make landmarks)"
+    if not isinstance(rec, dict):
+        raise ImportFilesError(f"{where} is not a JSON object (a route with route_id, nodes, landmarks and "
+                               f"sub_routes); {remedy}.")
+    rid = rec.get("route_id")
+    if not isinstance(rid, str) or not rid.strip() or len(rid) > 190:
+        raise ImportFilesError(f"{where} has no route_id (a text of 1-190 characters); {remedy}.")
+    nodes = rec.get("nodes")
+    if not isinstance(nodes, list) or not nodes or not all(_is_int(x) and 0 <= x < n_nodes for x in nodes):
+        raise ImportFilesError(f"{where} (route {rid!r}): nodes must be a list of node ids of graph/nodes.parquet "
+                               f"(0 to {n_nodes - 1:,}); {remedy}.")
+    subs = rec.get("sub_routes")
+    if not isinstance(subs, list) or not all(isinstance(sr, list) and sr and all(_is_int(x) and 0 <= x < len(nodes)
+                                                                                  for x in sr) for sr in subs):
+        raise ImportFilesError(f"{where} (route {rid!r}): sub_routes must be lists of positions along nodes; {remedy}.")
+    marks = rec.get("landmarks")
+    if not isinstance(marks, list) or not all(_is_int(x) and 0 <= x < len(nodes) for x in marks):
+        raise ImportFilesError(f"{where} (route {rid!r}): landmarks must be positions along nodes; {remedy}.")
+    pano_ids = rec.get("pano_ids")
+    if pano_ids is not None and not (isinstance(pano_ids, list) and len(pano_ids) == len(nodes)):
+        raise ImportFilesError(f"{where} (route {rid!r}): pano_ids must be a list as long as nodes; {remedy}.")
+
+
+@dataclass
+class RegionFiles:
+    """A region's artifacts, read and checked by ``read_region``: what ``import_region`` writes."""
+
+    region: str
+    street_names: list[str]
+    pairs: list[tuple[str, dict, str | None]]  # (pair_id, payload, gold answer or None)
+    routes: list[dict]  # the describe items' payloads
+    qual_route: dict | None
+    problems: list[str] = field(default_factory=list)
+
+
+def read_region(data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -> RegionFiles:
+    """Read and check every artifact of ``data/<region>/`` the import needs; touch no database.
+
+    Anything missing or malformed raises ImportFilesError naming the file (and line)
+    and what to run, before a database is opened or written.
+    """
+    root = check_region_files(data_dir, region)
+    tasks_path = root / "pairs" / "tasks.jsonl"
+    lm_path = root / "landmarks.jsonl"
+    out = RegionFiles(region=region, street_names=[], pairs=[], routes=[], qual_route=None)
 
     edges = None
     edges_path = root / "graph" / "edges.parquet"
     if edges_path.exists():
-        edges = pd.read_parquet(edges_path)
-        names = street_names_from_edges(edges)
+        edges = _read_parquet(edges_path, ("u", "v"), "rerun the graph stage")
+        out.street_names = street_names_from_edges(edges)
     else:
-        names = []
-        rep.problems.append(f"{str(edges_path)!r} is missing: street-name checks are off for {region!r}.")
+        out.problems.append(f"{str(edges_path)!r} is missing: street-name checks are off for {region!r}.")
+
+    if tasks_path.exists():
+        for line, t in _jsonl_records(tasks_path, "regenerate it (the pairs stage: make pairs)"):
+            _check_pair(t, f"{str(tasks_path)!r} line {line}")
+            payload = {k: t.get(k) for k in ("pair_id", "image_a", "image_b", "path_a", "path_b", "unit", "criteria", "left")}
+            payload["left"] = payload["left"] if payload["left"] in ("a", "b") else "a"
+            payload["region"] = t.get("region") or region
+            gold = t.get("gold")
+            out.pairs.append((t["pair_id"], payload, gold if gold in ("a", "b", "tie") else None))
+
+    if lm_path.exists():
+        import pandas as pd
+
+        nodes_path = root / "graph" / "nodes.parquet"
+        index_path = root / "panos" / "index.parquet"
+        for p in (nodes_path, index_path):
+            if not p.exists():
+                msg = f"{str(p)!r} is missing; the route pages need it. Run the graph and panos stages."
+                raise ImportFilesError(msg)
+        nodes = _read_parquet(nodes_path, ("node_id", "lat", "lon"), "rerun the graph stage")
+        nodes = nodes.sort_values("node_id").reset_index(drop=True)
+        if edges is None:
+            edges = pd.DataFrame({"u": [], "v": []})
+        index = _read_parquet(index_path, ("pano_id", "path"), "rerun the panos stage")
+        pano_rows = {r["pano_id"]: r for r in index.to_dict("records")}
+        routes = {}
+        routes_path = root / "routes.jsonl"
+        if routes_path.exists():
+            for line, r in _jsonl_records(routes_path, "regenerate it (the routes stage: make routes)"):
+                if not isinstance(r, dict) or not isinstance(r.get("route_id"), str):
+                    raise ImportFilesError(f"{str(routes_path)!r} line {line} is not a route with a route_id; "
+                                           "regenerate it (the routes stage: make routes).")
+                routes[r["route_id"]] = r
+        for line, rec in _jsonl_records(lm_path, "regenerate it (the landmarks stage: make landmarks)"):
+            where = f"{str(lm_path)!r} line {line}"
+            if isinstance(rec, dict) and len(rec.get("sub_routes") or []) < 1:
+                out.problems.append(f"Route {rec.get('route_id')!r} has no sub-routes; skipped.")
+                continue
+            _check_route(rec, where, len(nodes))
+            try:
+                payload = _route_payload(rec, routes.get(rec["route_id"]), nodes, edges, pano_rows, region)
+            except (KeyError, TypeError, ValueError, IndexError) as e:
+                msg = (f"{where} (route {rec['route_id']!r}) does not fit routes.jsonl, the graph or the panoramas "
+                       f"({type(e).__name__}: {e}); regenerate the route and landmark files (make routes landmarks).")
+                raise ImportFilesError(msg) from e
+            out.routes.append(payload)
+        if out.routes:
+            shortest = min(out.routes, key=lambda p: (p["length_m"] or len(p["steps"]), p["route_id"]))
+            out.qual_route = _trim_route(shortest, qual_subroutes)
+    return out
+
+
+def import_region(s: Session, data_dir: str | Path, region: str, *, qual_subroutes: int = 2,
+                  files: RegionFiles | None = None) -> ImportReport:
+    """Load ``data/<region>/`` artifacts into items (idempotent); the caller commits.
+
+    ``files`` is ``read_region``'s result when the caller read (and so checked) them
+    before opening the database; otherwise they are read here first.
+    """
+    if files is None:
+        files = read_region(data_dir, region, qual_subroutes=qual_subroutes)
+    rep = ImportReport(region=region, problems=list(files.problems))
+    names = files.street_names
     reg = s.get(Region, region)
     if reg is None:
         s.add(Region(name=region, street_names=names))
@@ -235,50 +388,19 @@ def import_region(s: Session, data_dir: str | Path, region: str, *, qual_subrout
         reg.imported_at = utcnow()
     rep.street_names = len(names)
     known = _known_items(s, region, ("rank", "qual_rank", "describe", "qual_route"))
-
-    if tasks_path.exists():
-        for t in _read_jsonl(tasks_path):
-            payload = {k: t.get(k) for k in ("pair_id", "image_a", "image_b", "path_a", "path_b", "unit", "criteria", "left")}
-            payload["left"] = payload["left"] if payload["left"] in ("a", "b") else "a"
-            payload["region"] = t.get("region") or region
-            gold = t.get("gold")
-            if gold in ("a", "b", "tie"):
-                _upsert_item(s, known, region, "qual_rank", t["pair_id"], payload, gold)
-                rep.gold_items += 1
-            else:
-                _upsert_item(s, known, region, "rank", t["pair_id"], payload)
-                rep.rank_items += 1
-
-    if lm_path.exists():
-        nodes_path = root / "graph" / "nodes.parquet"
-        index_path = root / "panos" / "index.parquet"
-        for p in (nodes_path, index_path):
-            if not p.exists():
-                msg = f"{str(p)!r} is missing; the route pages need it. Run the graph and panos stages."
-                raise ImportFilesError(msg)
-        nodes = pd.read_parquet(nodes_path).sort_values("node_id").reset_index(drop=True)
-        if edges is None:
-            edges = pd.DataFrame({"u": [], "v": []})
-        index = pd.read_parquet(index_path)
-        pano_rows = {r["pano_id"]: r for r in index.to_dict("records")}
-        routes = {}
-        routes_path = root / "routes.jsonl"
-        if routes_path.exists():
-            routes = {r["route_id"]: r for r in _read_jsonl(routes_path)}
-        payloads = []
-        for rec in _read_jsonl(lm_path):
-            if len(rec.get("sub_routes") or []) < 1:
-                rep.problems.append(f"Route {rec.get('route_id')!r} has no sub-routes; skipped.")
-                continue
-            payload = _route_payload(rec, routes.get(rec["route_id"]), nodes, edges, pano_rows, region)
-            _upsert_item(s, known, region, "describe", rec["route_id"], payload)
-            payloads.append(payload)
-            rep.describe_items += 1
-        if payloads:
-            shortest = min(payloads, key=lambda p: (p["length_m"] or len(p["steps"]), p["route_id"]))
-            q = _trim_route(shortest, qual_subroutes)
-            _upsert_item(s, known, region, "qual_route", q["route_id"], q)
-            rep.qual_routes = 1
+    for pair_id, payload, gold in files.pairs:
+        if gold is not None:
+            _upsert_item(s, known, region, "qual_rank", pair_id, payload, gold)
+            rep.gold_items += 1
+        else:
+            _upsert_item(s, known, region, "rank", pair_id, payload)
+            rep.rank_items += 1
+    for payload in files.routes:
+        _upsert_item(s, known, region, "describe", payload["route_id"], payload)
+        rep.describe_items += 1
+    if files.qual_route is not None:
+        _upsert_item(s, known, region, "qual_route", files.qual_route["route_id"], files.qual_route)
+        rep.qual_routes = 1
     s.flush()
     log.info(rep.summary())
     return rep

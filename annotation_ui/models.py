@@ -219,3 +219,36 @@ class Payment(Base):
     note: Mapped[str | None] = mapped_column(sa.Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     paid_at: Mapped[dt.datetime | None]
+
+
+class AdminAccount(Base):
+    """An admin account's session generation: a session cookie of an older generation is void."""
+
+    __tablename__ = "admin_accounts"
+    name: Mapped[str] = mapped_column(sa.String(64), primary_key=True)
+    generation: Mapped[int] = mapped_column(default=1)
+    # HMAC of the current ADMIN_PASSWORD under SECRET_KEY: a changed password moves the generation on.
+    password_fingerprint: Mapped[str | None] = mapped_column(sa.String(64))
+    changed_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class LoginThrottle(Base):
+    """Failed admin sign-ins under one key (``account:<name>`` or ``addr:<client address>``)."""
+
+    __tablename__ = "login_throttle"
+    key: Mapped[str] = mapped_column(sa.String(200), primary_key=True)
+    failures: Mapped[int]
+    last_failure_at: Mapped[dt.datetime]
+    next_allowed_at: Mapped[dt.datetime]
+
+
+class Invite(Base):
+    """A self-hosted invite link that was issued; the token carries its ``id``, signed."""
+
+    __tablename__ = "invites"
+    id: Mapped[str] = mapped_column(sa.String(32), primary_key=True)
+    worker_id: Mapped[str] = mapped_column(sa.String(180), index=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime | None]
+    revoked_at: Mapped[dt.datetime | None]
+    note: Mapped[str | None] = mapped_column(sa.Text)

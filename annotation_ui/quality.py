@@ -49,9 +49,54 @@ def bad_characters(text: str) -> list[str]:
 
 
 def clean(text: str | None) -> str:
-    """Normalise what the browser sent: NFC, CRLF to LF, outer whitespace trimmed, tabs to spaces."""
+    """Normalise what the browser sent: NFC, CRLF to LF, outer whitespace trimmed, tabs to spaces.
+
+    This is the text every check runs on, and so the text that is stored: callers
+    check ``clean(raw)`` and store that same string, never ``raw``.
+    """
     text = unicodedata.normalize("NFC", text or "")
     return text.replace("\r\n", "\n").replace("\r", "\n").replace("\t", " ").strip()
+
+
+#: Combining marks allowed in a row on one letter (after NFC): Vietnamese needs 2,
+#: pointed Hebrew 3; a "Zalgo" pile-up of dozens spills over the lines around it.
+MAX_MARKS_PER_CHAR = 4
+
+
+def most_stacked_marks(text: str) -> int:
+    """Return the longest run of combining marks (Unicode category M) in ``text``."""
+    best = run = 0
+    for ch in text:
+        if unicodedata.category(ch)[0] == "M":
+            run += 1
+            best = max(best, run)
+        else:
+            run = 0
+    return best
+
+
+def for_matching(text: str | None) -> str:
+    """``text`` as the street-name check compares it: NFKC (so NFD, full-width and ligature forms match too)."""
+    return unicodedata.normalize("NFKC", text or "")
+
+
+def check_field(raw: str | None, *, label: str, max_chars: int, min_chars: int = 0,
+                max_marks: int = MAX_MARKS_PER_CHAR) -> tuple[str, str | None]:
+    """Clean a free-text form field (an admin's feedback, reason or note); return (text to store, problem or None).
+
+    The same rules as a worker's text: length in code points of the cleaned (NFC)
+    text, no control, format or private-use characters, no pile-ups of accents.
+    """
+    text = clean(raw)
+    cap = label[0].upper() + label[1:]
+    if not min_chars <= len(text) <= max_chars:
+        return text, f"{cap} must be {min_chars:,} to {max_chars:,} characters (it has {len(text):,})."
+    bad = bad_characters(text)
+    if bad:
+        return text, f"{cap} contains characters that are not allowed ({', '.join(bad[:5])}). Please use plain text."
+    if most_stacked_marks(text) > max_marks:
+        return text, f"{cap} has more than {max_marks} accents on one letter. Please use plain text."
+    return text, None
 
 
 class StreetNamePatterns(list):
@@ -70,14 +115,18 @@ _BEFORE, _AFTER = r"(?<![^\W_])(?:", r")\.?(?![^\W_])"
 
 
 def street_name_patterns(names: Iterable[str]) -> StreetNamePatterns:
-    """Compile a whole-word, case-insensitive pattern per street name (plus its abbreviation)."""
+    """Compile a whole-word, case-insensitive pattern per street name (plus its abbreviation).
+
+    The patterns match ``for_matching`` text (NFKC); names are normalised the same way.
+    """
     pats, alts = [], []
     for name in names:
         name = name.strip()
         if len(name) < 4:
             continue
-        variants = {name}
-        parts = name.split()
+        norm = for_matching(name)
+        variants = {norm}
+        parts = norm.split()
         if len(parts) > 1 and parts[-1].casefold() in _ABBREV:
             variants.add(" ".join(parts[:-1] + [_ABBREV[parts[-1].casefold()]]))
         alt = "|".join(re.escape(v).replace(r"\ ", r"\s+") for v in sorted(variants, key=len, reverse=True))
@@ -90,20 +139,25 @@ def street_name_patterns(names: Iterable[str]) -> StreetNamePatterns:
 
 
 def street_names_in(text: str, patterns: Sequence[tuple[str, re.Pattern]]) -> list[str]:
+    """Return the street names ``text`` mentions, whatever Unicode form either is written in."""
+    text = for_matching(text)
     any_pattern = getattr(patterns, "any", None)
-    if any_pattern is not None and not any_pattern.search(text or ""):
+    if any_pattern is not None and not any_pattern.search(text):
         return []
-    return [name for name, pat in patterns if pat.search(text or "")]
+    return [name for name, pat in patterns if pat.search(text)]
 
 
 def mentions_direction(text: str) -> bool:
     return bool(_DIRECTION_RE.search(text or ""))
 
 
-def check_texts(fields: Sequence[tuple[str, str, str]], *, max_chars: int, min_words: dict[str, int]) -> dict[str, str]:
+def check_texts(fields: Sequence[tuple[str, str, str]], *, max_chars: int, min_words: dict[str, int],
+                max_marks: int = MAX_MARKS_PER_CHAR) -> dict[str, str]:
     """Check ``(field name, label, text)`` triples; return ``{field name: message}`` for each problem.
 
-    ``min_words`` maps a field kind (``landmark``/``direction``, the name's prefix) to its minimum.
+    ``text`` is ``clean``'s output, and what passes is stored as it is: the length is
+    in code points of that (NFC) text. ``min_words`` maps a field kind
+    (``landmark``/``direction``, the name's prefix) to its minimum.
     """
     errors: dict[str, str] = {}
     for name, label, text in fields:
@@ -118,6 +172,10 @@ def check_texts(fields: Sequence[tuple[str, str, str]], *, max_chars: int, min_w
         if bad:
             errors[name] = (f"{label[0].upper() + label[1:]} contains characters that are not allowed "
                             f"({', '.join(bad[:5])}). Please use plain text.")
+            continue
+        if most_stacked_marks(text) > max_marks:
+            errors[name] = (f"{label[0].upper() + label[1:]} has more than {max_marks} accents on one letter. "
+                            "Please use plain text.")
             continue
         need = min_words.get(kind, 1)
         if len(words(text)) < need:

@@ -25,6 +25,18 @@ DEFAULTS: dict[str, object] = {
     "PORT": 5000,
     # Crowd platforms in use, comma separated: selfhosted, prolific, mturk.
     "CROWD_PLATFORMS": "selfhosted",
+    # Prolific and MTurk arrivals are checked with the platform's API (PROLIFIC_TOKEN;
+    # AWS requester credentials). A platform that cannot check them is OFF unless it
+    # is named here (comma separated); the start-up log then names the risk.
+    "ALLOW_UNVERIFIED_ARRIVALS": "",
+    # MTurk arrivals: auto (check with the requester API when AWS_ACCESS_KEY_ID or
+    # AWS_PROFILE is set), on (always; boto3 finds the credentials), off.
+    "MTURK_VERIFY_ARRIVAL": "auto",
+    # Self-hosted invite links expire this many seconds after they are made (a link
+    # may carry its own, shorter or longer, age). Revoked invites, and the tickets
+    # made from them, stop working within INVITE_REVOCATION_CHECK_S in every process.
+    "INVITE_MAX_AGE_S": 14 * 24 * 3600,
+    "INVITE_REVOCATION_CHECK_S": 5.0,
     # Optional online basemap, e.g. "https://tile.openstreetmap.org/{z}/{x}/{y}.png".
     # Unset, the map draws only the region's own road graph (works offline).
     "TILE_URL": None,
@@ -57,7 +69,10 @@ DEFAULTS: dict[str, object] = {
     "REVIEW_SAMPLE_FIRST": 3,
     "REVIEW_SAMPLE_EVERY": 5,
     # Text rules.
+    # Code points of the stored (NFC) text; and at most this many combining marks in a
+    # row on one letter (Vietnamese needs 2; a "Zalgo" pile-up spills over other lines).
     "TEXT_MAX_CHARS": 300,
+    "TEXT_MAX_MARKS_PER_CHAR": 4,
     "LANDMARK_MIN_WORDS": 2,
     "DIRECTION_MIN_WORDS": 2,
     # The follow task (paper section 5, the "Human" row of Table 3). The walk stops
@@ -88,15 +103,37 @@ DEFAULTS: dict[str, object] = {
     "SIMULATED_WORKER_PREFIX": "sim-",
     # Admin: ADMIN_PASSWORD comes from the environment; unset, admin login is disabled.
     "ADMIN_PASSWORD": None,
-    # Failed admin sign-ins allowed per client address in a sliding window; beyond
-    # them the login answers 429 until the window has passed. Counted per app
-    # process (gunicorn workers each count), so the real bound is N workers x this.
-    "ADMIN_LOGIN_MAX_FAILURES": 5,
-    "ADMIN_LOGIN_WINDOW_S": 300,
+    # Wrong admin passwords are counted in the database (every gunicorn worker shares
+    # the count) per client address and per account. Past the free failures each one
+    # doubles the wait before the next password is checked (1, 2, 4, ... s) up to the
+    # cap; never a lock. The account's cap is short, so an attacker on one address
+    # delays the admin on another by at most that; the address's cap is long.
+    # Failures older than ADMIN_LOGIN_FORGET_S are forgotten.
+    "ADMIN_LOGIN_FREE_FAILURES_PER_ADDRESS": 5,
+    "ADMIN_LOGIN_MAX_DELAY_PER_ADDRESS_S": 900,
+    "ADMIN_LOGIN_FREE_FAILURES_PER_ACCOUNT": 20,
+    "ADMIN_LOGIN_MAX_DELAY_PER_ACCOUNT_S": 30,
+    "ADMIN_LOGIN_FORGET_S": 24 * 3600,
+    # An admin session unused for this long ends (sign in again).
+    "ADMIN_IDLE_TIMEOUT_S": 30 * 60,
     "SESSION_COOKIE_HTTPONLY": True,
     "SESSION_COOKIE_SAMESITE": "Lax",
     "MAX_CONTENT_LENGTH": 256 * 1024,
+    # Behind a reverse proxy (annotation_ui.proxy, deploy/): the proxies whose
+    # X-Forwarded-For/-Proto/-Host/-Port are believed, comma separated addresses or
+    # CIDR networks ("127.0.0.1", "10.0.0.0/8, ::1"). Empty: no forwarded header is.
+    "TRUSTED_PROXIES": "",
+    # How many trusted proxies in a row append to X-Forwarded-For (2: a load balancer, then nginx).
+    "TRUSTED_PROXY_HOPS": 1,
+    # Strict-Transport-Security on HTTPS responses (request.is_secure); 0 sends none.
+    # The admin session cookie is Secure on HTTPS requests, and always when
+    # SESSION_COOKIE_SECURE is set.
+    "HSTS_MAX_AGE_S": 365 * 24 * 3600,
 }
+
+class SettingsError(ValueError):
+    """A setting (environment, instance config) is not valid; the message names it and says what to do."""
+
 
 #: Environment variables read on top of the instance config, with their parsers.
 ENV_VARS: dict[str, type] = {
@@ -111,8 +148,14 @@ ENV_VARS: dict[str, type] = {
     "DATA_DIR": str,
     "PROLIFIC_COMPLETION_CODE": str,
     "PROLIFIC_VERIFY_ARRIVAL": str,
+    "ALLOW_UNVERIFIED_ARRIVALS": str,
+    "MTURK_VERIFY_ARRIVAL": str,
+    "INVITE_MAX_AGE_S": int,
     "MTURK_PRODUCTION": str,
     "SESSION_COOKIE_SECURE": bool,
+    "TRUSTED_PROXIES": str,
+    "TRUSTED_PROXY_HOPS": int,
+    "HSTS_MAX_AGE_S": int,
 }
 
 
@@ -131,10 +174,14 @@ def env_overrides(environ: dict[str, str] | None = None) -> dict[str, object]:
             try:
                 out[key] = int(raw)
             except ValueError as e:
-                msg = f"Environment variable {key} must be an integer, got {raw!r}."
-                raise ValueError(msg) from e
+                msg = f"Environment variable {key} must be a whole number, got {raw!r}; set a number or unset it."
+                raise SettingsError(msg) from e
         elif kind is bool:
-            out[key] = raw.strip().lower() in {"1", "true", "yes", "on"}
+            word = raw.strip().lower()
+            if word not in {"1", "true", "yes", "on", "0", "false", "no", "off"}:
+                msg = f"Environment variable {key} must be 1/0, true/false, yes/no or on/off, got {raw!r}."
+                raise SettingsError(msg)
+            out[key] = word in {"1", "true", "yes", "on"}
         else:
             out[key] = raw
     return out
@@ -144,6 +191,47 @@ def default_database_url(data_dir: str | Path, region: str) -> str:
     """Return the embedded SQLite URL ``data/<region>/crowd/annotations.db``."""
     path = Path(data_dir) / region / "crowd" / "annotations.db"
     return f"sqlite:///{path}"
+
+
+def validate(config) -> None:
+    """Check the settings a typo turns into a crash or a file in the wrong place; raise ``SettingsError``.
+
+    ``REGION`` must be a region folder name (``importer.REGION_RE``: it becomes a path
+    under ``DATA_DIR``), ``PORT`` a port, ``DATABASE_URL`` (when set) a URL SQLAlchemy
+    can open, ``CROWD_PLATFORMS`` known platforms. Nothing is created. The message
+    never repeats ``DATABASE_URL`` (it may hold a password).
+    """
+    from .importer import REGION_RE
+
+    region = config.get("REGION")
+    if not isinstance(region, str) or not REGION_RE.fullmatch(region):
+        msg = (f"REGION {region!r} is not a valid region name: use 1-64 lower-case letters, digits, '-' and '_' "
+               "(a folder under the data folder), e.g. REGION=helsinki.")
+        raise SettingsError(msg)
+    port = config.get("PORT")
+    if isinstance(port, str) and port.strip().isascii() and port.strip().isdigit():
+        port = int(port)
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise SettingsError(f"PORT must be a port number from 1 to 65535, got {config.get('PORT')!r}.")
+    url = config.get("DATABASE_URL")
+    if url:
+        import sqlalchemy as sa
+
+        hint = "set it like sqlite:////path/to/annotations.db or postgresql+psycopg://user:password@host/dbname"
+        try:
+            u = sa.engine.make_url(url)
+        except (sa.exc.ArgumentError, ValueError, TypeError) as e:
+            raise SettingsError(f"DATABASE_URL is not a database URL; {hint}.") from e
+        try:
+            dialect = u.get_dialect()
+        except (sa.exc.NoSuchModuleError, ImportError) as e:
+            raise SettingsError(f"DATABASE_URL names an unknown database kind {u.drivername!r}; {hint}.") from e
+        try:
+            dialect.import_dbapi()
+        except ImportError as e:
+            raise SettingsError(f"DATABASE_URL needs the {u.drivername!r} driver, which is not installed; "
+                                f"install it or {hint}.") from e
+    platforms_in_use(config)
 
 
 def platforms_in_use(config) -> tuple[str, ...]:
@@ -157,5 +245,5 @@ def platforms_in_use(config) -> tuple[str, ...]:
     bad = [n for n in names if n not in known]
     if bad:
         msg = f"CROWD_PLATFORMS names unknown platforms {bad!r}; choose from {list(known)!r}."
-        raise ValueError(msg)
+        raise SettingsError(msg)
     return tuple(n for n in known if n in names)

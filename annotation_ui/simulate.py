@@ -1313,7 +1313,7 @@ def _crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int
     with app.app_context(), tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         s = app.extensions["t2n_db"]["sessionmaker"]()
         try:
-            counts = export_mod.export(s, tmp, region=region)
+            counts = export_mod.export(s, tmp, region=region, write_empty=True)
         finally:
             s.close()
         out.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ import sqlalchemy as sa
 from flask import (Blueprint, abort, current_app, g, redirect, render_template, request, url_for)
 from sqlalchemy.exc import IntegrityError
 
-from . import allocation, db, quality, security
+from . import allocation, db, invites, quality, security
 from .models import Assignment, Item, QualificationAttempt, Region, Submission, Worker, utcnow
 from .platforms import Arrival, PlatformError
 
@@ -116,6 +116,8 @@ def _load_worker():
     if data is None:
         abort(403, description="This link has expired or is not valid. Please open the task again from your "
                                "invitation or from the crowd platform.")
+    if data.get("i") and invites.is_revoked(data["i"]):
+        abort(403, description="This invitation was withdrawn. Please ask the organisers for a new link.")
     task_page = request.endpoint == "worker.task"
     aid = (request.view_args or {}).get("aid") if task_page else None
     if not (isinstance(aid, str) and len(aid) <= 32):
@@ -243,8 +245,13 @@ def _arrive(name: str):
     kind = request.args.get("kind") if request.args.get("kind") in ("rank", "describe", "follow") else None
     if arrival.preview:
         return _preview(kind)
+    if invites.is_revoked(arrival.invite_id):
+        abort(403, description="This invitation was withdrawn. Please ask the organisers for a new link.")
     s = db.session()
     key = f"{arrival.platform}:{arrival.worker_id}"
+    if arrival.external_assignment_id is not None and _taken_by_another(s, arrival, key):
+        abort(403, description="This task session belongs to another worker. Please open the task again from "
+                               "the crowd platform.")
     worker = s.get(Worker, key)
     prefix = current_app.config["SIMULATED_WORKER_PREFIX"]
     if worker is None:
@@ -256,11 +263,36 @@ def _arrive(name: str):
             s.commit()
         except IntegrityError:
             s.rollback()  # a parallel first arrival made it
-    ticket = security.make_ticket({"w": key, "p": arrival.platform, "ea": arrival.external_assignment_id,
-                                   "et": arrival.external_task_id, "st": arrival.submit_to})
+    fields = {"w": key, "p": arrival.platform, "ea": arrival.external_assignment_id,
+              "et": arrival.external_task_id, "st": arrival.submit_to}
+    if arrival.invite_id:
+        fields["i"] = arrival.invite_id
+    ticket = security.make_ticket(fields)
     if arrival.platform == "mturk" and kind:
         return redirect(url_for("worker.next_task", ticket=ticket, kind=kind), 303)
     return redirect(url_for("worker.home", ticket=ticket), 303)
+
+
+def _taken_by_another(s, arrival: Arrival, key: str) -> bool:
+    """Has another worker of this platform taken tasks under this platform session (MTurk assignment, Prolific session)?
+
+    A platform session is one worker's: an arrival naming someone else with it is forged.
+    """
+    other = s.scalar(sa.select(Assignment.worker_id).where(
+        Assignment.external_assignment_id == arrival.external_assignment_id, Assignment.worker_id != key,
+        Assignment.worker_id.like(f"{arrival.platform}:%")).limit(1))
+    s.rollback()
+    return other is not None
+
+
+def bound_to_this_arrival(a) -> bool:
+    """Was this lease taken under the platform session this ticket came from?
+
+    A lease taken during one Prolific session (or MTurk assignment) is reachable
+    only from that session: an arrival that names the same worker with another
+    session (a forged ``PROLIFIC_PID`` or ``workerId``) never reaches it.
+    """
+    return (getattr(a, "external_assignment_id", None) or None) == (g.ticket_data.get("ea") or None)
 
 
 def _preview(kind: str | None):
@@ -308,11 +340,12 @@ def home():
             {"kind": "rank", "title": "Compare landmark pairs",
              "n": allocation.items_remaining(s, w.id, "rank", now, max_age_s=age),
              "pay": cfg["REWARD_RANK_CENTS"], "time": "about 5 seconds each",
-             "held": allocation.active_lease(s, w.id, "rank")},
+             "held": allocation.active_lease(s, w.id, "rank", external_assignment_id=g.ticket_data.get("ea"))},
             {"kind": "describe", "title": "Describe a route",
              "n": allocation.items_remaining(s, w.id, "describe", now, max_age_s=age),
              "pay": cfg["REWARD_DESCRIBE_CENTS"], "time": "about 3 minutes each",
-             "held": allocation.active_lease(s, w.id, "describe")},
+             "held": allocation.active_lease(s, w.id, "describe",
+                                             external_assignment_id=g.ticket_data.get("ea"))},
         ]
         from .follow import home_offer
 
@@ -329,6 +362,7 @@ def home():
 
 @bp.post("/w/<ticket>/finish")
 def finish():
+    _not_blocked()  # a finish token fetched before the block must not still hand in
     s = db.session()
     w = g.worker
     _check(request.form.get("csrf_token"), "finish", w.id)
@@ -340,7 +374,10 @@ def finish():
 
 
 def _handoff(local_assignment_id: str):
-    platform = _platforms()[g.ticket_data["p"]]
+    _not_blocked()
+    platform = _platforms().get(g.ticket_data["p"])
+    if platform is None:
+        abort(403, description="This site no longer takes workers from that platform. Please contact the requester.")
     try:
         out = platform.completion(_arrival(), local_assignment_id=local_assignment_id, answer={"stored": "1"})
     except PlatformError as e:
@@ -383,7 +420,7 @@ def next_task(kind: str):
 def _own_assignment(aid: str) -> Assignment:
     s = db.session()
     a = s.get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
-    if a is None or a.worker_id != g.worker.id or a.kind not in ("rank", "describe"):
+    if a is None or a.worker_id != g.worker.id or a.kind not in ("rank", "describe") or not bound_to_this_arrival(a):
         abort(404, description="There is no such task for you. It may have been given to another worker.")
     return a
 
@@ -394,7 +431,7 @@ class TaskRow(SimpleNamespace):
 
 _A, _I = Assignment.__table__, Item.__table__
 _TASK_COLUMNS = [c.label(f"t_{c.name}") for c in (_A.c.id, _A.c.item_id, _A.c.kind, _A.c.status, _A.c.worker_id,
-                                                   _A.c.leased_at, _A.c.served_at)]
+                                                   _A.c.leased_at, _A.c.served_at, _A.c.external_assignment_id)]
 _TASK_COLUMNS += [c.label(f"t_item_{c.name}") for c in (_I.c.region, _I.c.kind, _I.c.key, _I.c.payload, _I.c.gold)]
 _TASK_BY_ID = sa.select(*_TASK_COLUMNS).join_from(_A, _I, _I.c.id == _A.c.item_id).where(_A.c.id == sa.bindparam("aid"))
 _WORKER_AND_TASK = (sa.select(Worker.__table__, *_TASK_COLUMNS)
@@ -410,7 +447,8 @@ def _task_from_row(r) -> TaskRow | None:
     item = SimpleNamespace(id=r["t_item_id"], region=r["t_item_region"], kind=r["t_item_kind"], key=r["t_item_key"],
                            payload=r["t_item_payload"], gold=r["t_item_gold"])
     return TaskRow(id=r["t_id"], item_id=r["t_item_id"], kind=r["t_kind"], status=r["t_status"],
-                   worker_id=r["t_worker_id"], leased_at=r["t_leased_at"], served_at=r["t_served_at"], item=item)
+                   worker_id=r["t_worker_id"], leased_at=r["t_leased_at"], served_at=r["t_served_at"], item=item,
+                   external_assignment_id=r["t_external_assignment_id"])
 
 
 def _task_row(aid: str) -> TaskRow | None:
@@ -433,7 +471,7 @@ def task(aid: str):
         lost = _lost_post(aid, a)
         if lost is not None:
             return lost
-    if a is None or a.worker_id != g.worker.id or a.kind not in ("rank", "describe"):
+    if a is None or a.worker_id != g.worker.id or a.kind not in ("rank", "describe") or not bound_to_this_arrival(a):
         abort(404, description="There is no such task for you. It may have been given to another worker.")
     if a.status == "submitted":
         return redirect(url_for("worker.home", done=a.kind, draft=a.id), 303)
@@ -536,23 +574,26 @@ def _read_describe(item: Item) -> tuple[dict, dict, dict]:
     n = len(item.payload["sub_routes"])
     last = len(item.payload["steps"]) - 1
     fields = _describe_fields(n)
-    values = {name: text for name, _, text in fields}
+    # What is checked (quality.clean: NFC, no tabs or CRs, trimmed) is what is stored.
+    checked = {name: text for name, _, text in fields}
+    values: dict[str, Any] = dict(checked)
     visited = _int(request.form.get("visited_max"), 0, hi=last)
     values["visited_max"] = visited
     # The counts so far travel back with a form that comes back for corrections.
     values["keystrokes"] = _int(request.form.get("keystrokes"), 0, hi=10**7)
     values["paste_events"] = _int(request.form.get("paste_events"), 0, hi=10**6)
-    # Raw values are re-shown even when too long, so nothing typed is lost.
+    # Raw values are re-shown (even when too long), so nothing typed is lost; they are never stored.
     for k in range(1, n + 1):
         for f in ("direction", "landmark"):
             values[f"{f}_{k}"] = (request.form.get(f"{f}_{k}") or "")[:20_000].strip()
     errors = quality.check_texts(fields, max_chars=int(cfg["TEXT_MAX_CHARS"]),
                                  min_words={"landmark": int(cfg["LANDMARK_MIN_WORDS"]),
-                                            "direction": int(cfg["DIRECTION_MIN_WORDS"])})
+                                            "direction": int(cfg["DIRECTION_MIN_WORDS"])},
+                                 max_marks=int(cfg.get("TEXT_MAX_MARKS_PER_CHAR", quality.MAX_MARKS_PER_CHAR)))
     if visited < last:
         errors["route"] = "Please move along the whole route, to the destination, before submitting."
-    answer = {"landmarks": [values[f"landmark_{k}"] for k in range(1, n + 1)],
-              "directions": [values[f"direction_{k}"] for k in range(1, n + 1)],
+    answer = {"landmarks": [checked[f"landmark_{k}"] for k in range(1, n + 1)],
+              "directions": [checked[f"direction_{k}"] for k in range(1, n + 1)],
               "visited_max": visited, "client_ms": _int(request.form.get("client_ms"), None, hi=86_400_000)}
     return values, errors, answer
 
@@ -722,8 +763,14 @@ def qualify_route(qid: str):
 
 
 def qualification_reasons(answer: dict, patterns, *, min_words: int) -> list[str]:
-    """Check a qualification route description against the reference rules; return what failed."""
+    """Check a qualification route description against the reference rules; return what failed.
+
+    The texts are checked as ``quality.clean`` leaves them (NFC, as stored), and
+    street names are looked for in any Unicode form (``quality.street_names_in``).
+    """
     reasons = []
+    answer = {"landmarks": [quality.clean(t) for t in answer.get("landmarks") or []],
+              "directions": [quality.clean(t) for t in answer.get("directions") or []]}
     for k, text in enumerate(answer.get("landmarks") or [], 1):
         if len(quality.words(text)) < min_words:
             reasons.append(f"Landmark {k} is too short: please use at least {min_words} words.")

@@ -34,14 +34,14 @@ def test_db_upgrade_import_and_export_from_the_command_line(tmp_path):
     env = _env(tmp_path)
     r = _run(["db", "upgrade"], env)
     assert r.returncode == 0, r.stderr
-    assert "Database at revision 0005." in r.stdout
+    assert "Database at revision 0006." in r.stdout
     r = _run(["import", "--region", REGION, "--workers", "1"], env)
     assert r.returncode == 0, r.stderr
     assert "Published 6 new rank assignments" in r.stdout
     out = tmp_path / "crowd"
-    r = _run(["export", "--out", str(out), "--region", REGION], env)
-    assert r.returncode == 0, r.stderr
-    assert (out / "judgements.jsonl").read_text() == "" and (out / "descriptions.jsonl").exists()
+    r = _run(["export", "--out", str(out), "--region", REGION], env)  # nothing answered yet
+    assert r.returncode == 2 and r.stderr.strip().startswith("error: The database holds no judgements")
+    assert "Traceback" not in r.stderr and not out.exists()
 
 
 def test_serve_honours_port_and_imports_the_region(tmp_path):

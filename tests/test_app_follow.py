@@ -402,7 +402,7 @@ def test_export_writes_follows_and_the_human_row(described, tmp_path):
 
 
 def test_mturk_preview_shows_the_start_and_writes_nothing(tmp_path):
-    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,mturk")
+    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,mturk", ALLOW_UNVERIFIED_ARRIVALS="mturk")
     client = app.test_client()
     describe_as(app, client, "writer")
     publish_follows(app)
@@ -592,7 +592,7 @@ def test_off_route_views_come_from_the_corridor_or_are_rendered_on_demand(tmp_pa
 
 
 def test_an_mturk_follow_hit_walks_then_hands_off_to_turk_submit_to(tmp_path):
-    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,mturk", FAST_FOLLOW_S=0.0)
+    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,mturk", FAST_FOLLOW_S=0.0, ALLOW_UNVERIFIED_ARRIVALS="mturk")
     try:
         describe_as(app, app.test_client(), "writer")
         publish_follows(app)

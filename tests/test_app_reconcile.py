@@ -21,7 +21,8 @@ SESSIONS = ["7d" + c * 22 for c in "def"]
 
 @pytest.fixture
 def crowd_app(tmp_path):
-    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,prolific,mturk", PROLIFIC_COMPLETION_CODE="C0DE1234")
+    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,prolific,mturk", PROLIFIC_COMPLETION_CODE="C0DE1234",
+                   ALLOW_UNVERIFIED_ARRIVALS="prolific,mturk")
     yield app
     app.extensions["t2n_db"]["engine"].dispose()
 

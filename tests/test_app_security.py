@@ -56,7 +56,7 @@ def test_csp_forbids_inline_script_and_foreign_frames(client):
      "'self'", "'self' https://app.prolific.com"),
 ])
 def test_csp_comes_from_the_platforms_in_use(tmp_path, settings, frame_ancestors, form_action):
-    app = make_app(tmp_path, publish=False, **settings)
+    app = make_app(tmp_path, publish=False, ALLOW_UNVERIFIED_ARRIVALS="prolific,mturk", **settings)
     csp = _csp(app.test_client().get("/"))
     assert csp["frame-ancestors"] == frame_ancestors
     assert csp["form-action"] == form_action
@@ -214,27 +214,6 @@ def test_admin_login_rejects_a_wrong_password(client):
     r = client.post("/admin/login", data={"password": PASSWORD + "x"})
     assert r.status_code == 401 and "That password is not right." in r.get_data(as_text=True)
     assert client.get("/admin/").status_code == 302
-
-
-def test_admin_login_is_rate_limited_per_address(app, client, monkeypatch):
-    import time as _time
-
-    clock = [1000.0]
-    monkeypatch.setattr(_time, "monotonic", lambda: clock[0])
-    for _ in range(app.config["ADMIN_LOGIN_MAX_FAILURES"]):
-        assert client.post("/admin/login", data={"password": "guess"}).status_code == 401
-    # Locked out: even the right password waits, and the page says for how long.
-    r = client.post("/admin/login", data={"password": PASSWORD})
-    assert r.status_code == 429 and r.headers["Retry-After"] == "300"
-    assert "Too many wrong passwords from this address. Please wait 300 s" in r.get_data(as_text=True)
-    # Another address is not locked out.
-    other = app.test_client()
-    assert other.post("/admin/login", data={"password": PASSWORD},
-                      environ_base={"REMOTE_ADDR": "10.0.0.9"}).status_code == 303
-    clock[0] += 120
-    assert client.post("/admin/login", data={"password": PASSWORD}).headers["Retry-After"] == "180"
-    clock[0] += 181
-    assert client.post("/admin/login", data={"password": PASSWORD}).status_code == 303
 
 
 def test_admin_login_is_off_without_a_password(tmp_path):

@@ -46,10 +46,10 @@ def test_migrations_create_every_table_at_head(sapp):
     eng = sapp.extensions["t2n_db"]["engine"]
     names = set(sa.inspect(eng).get_table_names())
     assert {"regions", "batches", "items", "workers", "assignments", "submissions", "qualification_attempts",
-            "payments", "follow_steps", "alembic_version"} <= names
-    assert db.current_revision(eng) == "0005"
+            "payments", "follow_steps", "admin_accounts", "login_throttle", "invites", "alembic_version"} <= names
+    assert db.current_revision(eng) == "0006"
     db.upgrade(eng)  # a second upgrade is a no-op
-    assert db.current_revision(eng) == "0005"
+    assert db.current_revision(eng) == "0006"
 
 
 def test_models_match_the_migrations_and_downgrade_works(sapp):
@@ -66,7 +66,7 @@ def test_models_match_the_migrations_and_downgrade_works(sapp):
     command.downgrade(cfg, "0001")
     assert db.current_revision(eng) == "0001"
     command.upgrade(cfg, "head")
-    assert db.current_revision(eng) == "0005"
+    assert db.current_revision(eng) == "0006"
 
 
 def test_sqlite_runs_in_wal_mode_with_busy_timeout(app):

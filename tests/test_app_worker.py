@@ -355,7 +355,8 @@ PID, STUDY, SESSION = "5f" + "a" * 22, "6b" + "c" * 22, "7d" + "e" * 22
 
 @pytest.fixture
 def crowd_app(tmp_path):
-    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,prolific,mturk", PROLIFIC_COMPLETION_CODE="C0DE1234")
+    app = make_app(tmp_path, CROWD_PLATFORMS="selfhosted,prolific,mturk", PROLIFIC_COMPLETION_CODE="C0DE1234",
+                   ALLOW_UNVERIFIED_ARRIVALS="prolific,mturk")
     yield app
     app.extensions["t2n_db"]["engine"].dispose()
 
@@ -422,8 +423,9 @@ def test_mturk_submit_to_outside_the_allowlist_is_refused(crowd_app):
 def test_cli_invite_prints_working_links(app, runner):
     r = runner.invoke(args=["invite", "carol", "--base-url", "http://localhost:5000"])
     assert r.exit_code == 0
-    link = r.output.strip()
+    link = r.stdout.strip()
     assert link.startswith("http://localhost:5000/?token=")
+    assert "valid for 14 days" in r.stderr
     c = app.test_client()
     assert c.get(link.replace("http://localhost:5000", "")).status_code == 303
     assert SECRET not in r.output

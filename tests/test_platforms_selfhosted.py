@@ -17,9 +17,12 @@ SETTINGS = {"SECRET_KEY": SECRET}
 
 def test_valid_token_gives_the_worker():
     p = get_platform("selfhosted", SETTINGS)
-    a = p.arrival({"token": make_invite_token("alice-01", SECRET)})
+    a = p.arrival({"token": make_invite_token("alice-01", SECRET, invite_id="inv-alice-1")})
     assert a == Arrival(platform="selfhosted", worker_id="alice-01", preview=False,
-                        external_assignment_id=None, external_task_id=None, submit_to=None)
+                        external_assignment_id=None, external_task_id=None, submit_to=None, invite_id="inv-alice-1")
+    # Each token made without an id gets a new one, so each can be revoked on its own.
+    ids = {p.arrival({"token": make_invite_token("alice-01", SECRET)}).invite_id for _ in range(3)}
+    assert len(ids) == 3 and all(ids)
 
 
 def _tamper(token: str) -> str:

@@ -33,7 +33,7 @@ def live(tmp_path_factory):
     from werkzeug.serving import make_server
 
     tmp = tmp_path_factory.mktemp("ui")
-    app = make_app(tmp, CROWD_PLATFORMS="selfhosted,mturk", WORKERS_PER_ITEM=2)
+    app = make_app(tmp, CROWD_PLATFORMS="selfhosted,mturk", WORKERS_PER_ITEM=2, ALLOW_UNVERIFIED_ARRIVALS="mturk")
     srv = make_server("127.0.0.1", 0, app, threaded=True)
     t = threading.Thread(target=srv.serve_forever, daemon=True)
     t.start()

@@ -26,6 +26,7 @@ class Arrival:
     external_assignment_id: str | None  # MTurk assignmentId / Prolific SESSION_ID
     external_task_id: str | None  # MTurk hitId / Prolific STUDY_ID
     submit_to: str | None  # MTurk turkSubmitTo, already checked against the allowlist
+    invite_id: str | None = None  # self-hosted: the invite the token was issued as (revocable)
 
 
 class PlatformError(ValueError):
@@ -45,6 +46,21 @@ class CrowdPlatform(ABC):
     #: Origins the completion hand-off posts or redirects to (CSP ``form-action``).
     form_targets: tuple[str, ...] = ()
 
+    @property
+    def verifies_arrivals(self) -> bool:
+        """Can this platform tell a real arrival from one somebody typed?
+
+        Self-hosted invites are signed, so yes. Prolific and MTurk put plain ids in
+        the URL: only asking their API (``check_arrival``) tells. A platform that
+        cannot is off unless the operator opts in (``ALLOW_UNVERIFIED_ARRIVALS``).
+        """
+        return True
+
+    #: What an unverified arrival lets anyone do, for the start-up warning.
+    unverified_risk: str = ""
+    #: How to make arrivals verifiable, for the start-up warning.
+    verify_hint: str = ""
+
     @abstractmethod
     def arrival(self, args: Mapping[str, str]) -> Arrival:
         """Check the URL parameters of an arrival; raise ``PlatformError`` when they fail."""
@@ -61,8 +77,10 @@ class CrowdPlatform(ABC):
         """Confirm an arrival with the platform itself, where it can; return how it went.
 
         ``"unchecked"`` here (the URL parameters are all there is). A platform with
-        an API returns ``"verified"``, or ``"unverified"`` when its API could not be
-        asked, and raises ``PlatformError`` when the platform says the arrival is not real.
+        an API returns ``"verified"`` (or ``"hit-verified"``: MTurk, whose API knows an
+        assignment only once it is submitted), or ``"unverified"`` when its API could
+        not be asked and the operator allows that, and raises ``PlatformError`` when
+        the platform says the arrival is not real or could not be asked.
         """
         return "unchecked"
 
@@ -110,3 +128,33 @@ def get_platform(name: str, settings: Mapping) -> CrowdPlatform:
         return MTurkPlatform.from_settings(settings)
     msg = f"Unknown crowd platform {name!r}; choose one of {', '.join(PLATFORM_NAMES)}."
     raise PlatformConfigError(msg)
+
+
+def enabled_platforms(names, settings: Mapping, log) -> dict[str, CrowdPlatform]:
+    """Build the platforms named in ``names``; leave out (with a warning) those whose arrivals cannot be verified.
+
+    ``ALLOW_UNVERIFIED_ARRIVALS`` (comma-separated platform names) keeps such a
+    platform on; the start-up log then names the risk.
+    """
+    allow = settings.get("ALLOW_UNVERIFIED_ARRIVALS") or ()
+    if isinstance(allow, str):
+        allow = [a.strip().lower() for a in allow.split(",") if a.strip()]
+    bad = [a for a in allow if a not in PLATFORM_NAMES]
+    if bad:
+        msg = f"ALLOW_UNVERIFIED_ARRIVALS names unknown platforms {bad!r}; choose from {list(PLATFORM_NAMES)!r}."
+        raise PlatformConfigError(msg)
+    out: dict[str, CrowdPlatform] = {}
+    for name in names:
+        p = get_platform(name, settings)
+        if p.verifies_arrivals:
+            out[name] = p
+        elif name in allow:
+            log.warning("%s arrivals are NOT verified (ALLOW_UNVERIFIED_ARRIVALS=%s): %s Leases stay bound to the "
+                        "arrival's own session, and `python -m annotation_ui reconcile --platform %s` flags answers "
+                        "the platform does not know. %s", name, ",".join(allow), p.unverified_risk, name, p.verify_hint)
+            out[name] = p
+        else:
+            log.warning("%s is OFF although CROWD_PLATFORMS names it: its arrivals cannot be verified, and %s %s "
+                        "Or set ALLOW_UNVERIFIED_ARRIVALS=%s to take that risk.", name, p.unverified_risk[0].lower()
+                        + p.unverified_risk[1:], p.verify_hint, name)
+    return out

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import re
 from decimal import Decimal, InvalidOperation
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 from urllib.parse import urlsplit
 from xml.sax.saxutils import escape
 
@@ -64,7 +65,19 @@ class MTurkPlatform(CrowdPlatform):
     frame_ancestors = PRODUCTION_FRAME_HOSTS + (SANDBOX_WORKER_HOST,)
     form_targets = SUBMIT_HOSTS
 
-    def __init__(self, *, submit_hosts: tuple[str, ...] = SUBMIT_HOSTS):
+    unverified_risk = ("Anyone who types an assignmentId, hitId and workerId into the task URL is taken for that "
+                       "worker, and works in their name.")
+    verify_hint = ("Give the app requester credentials (AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, or AWS_PROFILE, "
+                   "or MTURK_VERIFY_ARRIVAL=on with another boto3 credential source) so each arrival's HIT is "
+                   "checked with MTurk.")
+    #: How many confirmed (worker, assignment, HIT) triples each process remembers.
+    VERIFIED_CACHE = 4096
+
+    def __init__(self, *, submit_hosts: tuple[str, ...] = SUBMIT_HOSTS,
+                 requester_factory: "Callable[[], MTurkRequester] | None" = None):
+        self._requester_factory = requester_factory
+        self._requester: MTurkRequester | None = None
+        self._verified: dict[tuple[str, str, str], str] = {}
         for h in submit_hosts:
             if h not in SUBMIT_HOSTS:
                 msg = f"MTURK_SUBMIT_HOSTS may only hold {', '.join(SUBMIT_HOSTS)}; got {h!r}."
@@ -79,7 +92,84 @@ class MTurkPlatform(CrowdPlatform):
         hosts = settings.get("MTURK_SUBMIT_HOSTS") or SUBMIT_HOSTS
         if isinstance(hosts, str):
             hosts = tuple(h.strip() for h in hosts.split(",") if h.strip())
-        return cls(submit_hosts=tuple(hosts))
+        verify = str(settings.get("MTURK_VERIFY_ARRIVAL") or "auto").strip().lower()
+        if verify not in ("auto", "on", "off"):
+            msg = f"MTURK_VERIFY_ARRIVAL must be one of auto, on, off; got {verify!r}."
+            raise PlatformConfigError(msg)
+        if verify == "auto":
+            verify = "on" if (os.environ.get("AWS_ACCESS_KEY_ID") or os.environ.get("AWS_PROFILE")) else "off"
+        factory = None
+        if verify == "on":
+            production = str(settings.get("MTURK_PRODUCTION") or "").strip().lower() in ("1", "true", "yes", "on")
+
+            def factory() -> MTurkRequester:
+                # An arrival waits on this: short timeouts, one retry.
+                from botocore.config import Config
+
+                cfg = Config(connect_timeout=3, read_timeout=5, retries={"max_attempts": 2, "mode": "standard"})
+                return MTurkRequester(production=production, config=cfg)
+
+        return cls(submit_hosts=tuple(hosts), requester_factory=factory)
+
+    @property
+    def verifies_arrivals(self) -> bool:
+        return self._requester_factory is not None
+
+    def check_arrival(self, arrival: Arrival) -> str:
+        """Ask MTurk whether the arrival's HIT is this requester's, and its assignment this worker's.
+
+        MTurk's ``GetAssignment`` answers only for an assignment that was submitted
+        (Submitted, Approved or Rejected); while a worker is still on the task it
+        knows the HIT alone (``GetHIT``). So: a HIT that is not this requester's, or
+        an assignment MTurk gives to another worker or HIT, is turned away; a live
+        HIT with an assignment not yet submitted is ``"hit-verified"``, and
+        ``reconcile`` checks the assignment once it is submitted. When MTurk cannot
+        be asked, the arrival is turned away.
+        """
+        if self._requester_factory is None:
+            return "unchecked"
+        key = (arrival.worker_id or "", arrival.external_assignment_id or "", arrival.external_task_id or "")
+        if key in self._verified:
+            return self._verified[key]
+        from botocore.exceptions import BotoCoreError, ClientError
+
+        retry = "We could not confirm this HIT with Mechanical Turk just now. Please wait a minute and open it again."
+        try:
+            if self._requester is None:
+                self._requester = self._requester_factory()
+            client = self._requester.client
+            client.get_hit(HITId=arrival.external_task_id)
+        except ClientError as e:
+            if _retryable(e):
+                log.warning("Could not confirm MTurk HIT %s (%s).", arrival.external_task_id,
+                            e.response.get("Error", {}).get("Code"))
+                raise PlatformError(retry) from None
+            msg = "This HIT is not one this site published. Please open the task from Mechanical Turk."
+            raise PlatformError(msg) from None
+        except BotoCoreError as e:
+            log.warning("Could not confirm MTurk HIT %s: %s", arrival.external_task_id, e)
+            raise PlatformError(retry) from None
+        status = "hit-verified"
+        try:
+            a = client.get_assignment(AssignmentId=arrival.external_assignment_id).get("Assignment") or {}
+        except ClientError as e:
+            if _retryable(e):
+                log.warning("Could not look up MTurk assignment %s (%s).", arrival.external_assignment_id,
+                            e.response.get("Error", {}).get("Code"))
+            a = None  # not submitted yet (MTurk knows only submitted assignments), or unknown
+        except BotoCoreError as e:
+            log.warning("Could not look up MTurk assignment %s: %s", arrival.external_assignment_id, e)
+            a = None
+        if a:
+            if a.get("WorkerId") != arrival.worker_id or a.get("HITId") != arrival.external_task_id:
+                msg = ("Mechanical Turk gives this assignment to another worker or HIT. Please open the task from "
+                       "Mechanical Turk.")
+                raise PlatformError(msg)
+            status = "verified"
+        if len(self._verified) >= self.VERIFIED_CACHE:
+            self._verified.pop(next(iter(self._verified)))
+        self._verified[key] = status
+        return status
 
     def arrival(self, args: Mapping[str, str]) -> Arrival:
         assignment = args.get("assignmentId")

@@ -95,7 +95,11 @@ class ProlificPlatform(CrowdPlatform):
         verify = str(settings.get("PROLIFIC_VERIFY_ARRIVAL") or "auto").strip().lower()
         has_token = bool(os.environ.get("PROLIFIC_TOKEN"))
         if verify == "auto":
-            verify = "check" if has_token else "off"
+            # With a token, every arrival is confirmed; one the API cannot confirm right
+            # now gets in only where unverified arrivals are allowed.
+            allow = str(settings.get("ALLOW_UNVERIFIED_ARRIVALS") or "").lower()
+            lenient = "prolific" in [a.strip() for a in allow.split(",")]
+            verify = ("check" if lenient else "require") if has_token else "off"
         factory = None
         if verify != "off" and has_token:
             base = str(settings.get("PROLIFIC_API_BASE") or API_BASE)
@@ -106,6 +110,14 @@ class ProlificPlatform(CrowdPlatform):
 
         return cls(settings.get("PROLIFIC_COMPLETION_CODE") or "", study_ids=tuple(ids), verify=verify,
                    client_factory=factory)
+
+    unverified_risk = ("Anyone who types a participant id (PROLIFIC_PID) into the study URL is taken for that "
+                       "participant, and works (and is paid) in their name.")
+    verify_hint = "Set PROLIFIC_TOKEN (a Prolific API token) so every arrival is confirmed with Prolific."
+
+    @property
+    def verifies_arrivals(self) -> bool:
+        return self.verify != "off" and self._client_factory is not None
 
     def check_arrival(self, arrival: Arrival) -> str:
         """Ask Prolific whether the arrival's session is this participant's, in this study.

@@ -1,14 +1,17 @@
 """Self-hosted crowd: invite links that carry a signed worker token.
 
 The worker id is never taken from a bare URL parameter. An invite token is an
-itsdangerous ``URLSafeTimedSerializer`` signature over ``{"w": worker_id}``
-(plus an optional maximum age), made with the app's ``SECRET_KEY`` and a salt
-that keeps these tokens from being valid anywhere else the key signs things.
+itsdangerous ``URLSafeTimedSerializer`` signature over ``{"w": worker_id, "i":
+invite id}`` (plus an optional maximum age; otherwise ``INVITE_MAX_AGE_S``),
+made with the app's ``SECRET_KEY`` and a salt that keeps these tokens from
+being valid anywhere else the key signs things. One invite is revoked by its id
+(the app's ``invites`` table); a new ``SECRET_KEY`` revokes them all.
 """
 
 from __future__ import annotations
 
 import re
+import secrets
 from typing import Mapping
 from urllib.parse import urlencode
 
@@ -20,6 +23,7 @@ INVITE_SALT = "talk2nav.invite.v1"
 TOKEN_PARAM = "token"
 # Letters, digits and a few separators; short enough for a log line and a URL.
 WORKER_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.@-]{0,63}")
+INVITE_ID_RE = re.compile(r"[A-Za-z0-9_-]{8,32}")
 # Parameters that would name a worker without proof; seeing one alone means a forged link.
 _UNSIGNED_ID_PARAMS = ("worker_id", "workerId", "worker", "PROLIFIC_PID")
 
@@ -42,23 +46,33 @@ def check_worker_id(worker_id: str) -> str:
     return worker_id
 
 
-def make_invite_token(worker_id: str, secret: str, *, max_age_s: int | None = None, salt: str = INVITE_SALT) -> str:
+def new_invite_id() -> str:
+    return secrets.token_urlsafe(12)
+
+
+def make_invite_token(worker_id: str, secret: str, *, max_age_s: int | None = None, salt: str = INVITE_SALT,
+                      invite_id: str | None = None) -> str:
     """Return a signed, URL-safe invite token for ``worker_id``.
 
-    ``max_age_s`` makes the token expire that many seconds after it was made.
+    The token carries an invite id (``invite_id``, or a new random one), so this
+    one invite can be revoked (``annotation_ui revoke-invite``); ``max_age_s`` makes
+    it expire that many seconds after it was made (else the app's ``INVITE_MAX_AGE_S``).
     """
     check_worker_id(worker_id)
     if max_age_s is not None and (not isinstance(max_age_s, int) or max_age_s <= 0):
         msg = f"max_age_s must be a positive number of seconds, got {max_age_s!r}."
         raise PlatformConfigError(msg)
-    payload = {"w": worker_id}
+    if invite_id is not None and not INVITE_ID_RE.fullmatch(invite_id):
+        msg = f"invite_id must be 8-32 URL-safe characters, got {invite_id!r}."
+        raise PlatformConfigError(msg)
+    payload = {"w": worker_id, "i": invite_id or new_invite_id()}
     if max_age_s is not None:
         payload["m"] = max_age_s
     return _serializer(secret, salt).dumps(payload)
 
 
-def read_invite_token(token: str, secret: str, *, max_age_s: int | None = None, salt: str = INVITE_SALT) -> str:
-    """Return the worker id inside a valid ``token``; raise ``PlatformError`` otherwise.
+def read_invite(token: str, secret: str, *, max_age_s: int | None = None, salt: str = INVITE_SALT) -> tuple[str, str | None]:
+    """Return ``(worker id, invite id)`` of a valid ``token``; raise ``PlatformError`` otherwise.
 
     The token's own maximum age wins; ``max_age_s`` is the default for tokens made without one.
     """
@@ -78,12 +92,37 @@ def read_invite_token(token: str, secret: str, *, max_age_s: int | None = None, 
     if not isinstance(worker_id, str) or not WORKER_ID_RE.fullmatch(worker_id):
         msg = "This invitation link is not valid. Please use the exact link you were sent."
         raise PlatformError(msg)
-    return worker_id
+    invite_id = payload.get("i")
+    if not (isinstance(invite_id, str) and INVITE_ID_RE.fullmatch(invite_id)):
+        invite_id = None
+    return worker_id, invite_id
 
 
-def invite_url(base_url: str, worker_id: str, secret: str, *, max_age_s: int | None = None, path: str = "/") -> str:
+def read_invite_token(token: str, secret: str, *, max_age_s: int | None = None, salt: str = INVITE_SALT) -> str:
+    """Return the worker id inside a valid ``token``; raise ``PlatformError`` otherwise."""
+    return read_invite(token, secret, max_age_s=max_age_s, salt=salt)[0]
+
+
+def invite_id_of(token_or_link: str, secret: str, *, salt: str = INVITE_SALT) -> tuple[str, str] | None:
+    """Return ``(worker id, invite id)`` of an invite token or link signed with ``secret``, expired or not; else None."""
+    from urllib.parse import parse_qs, urlsplit
+
+    token = token_or_link.strip()
+    if "?" in token or token.startswith("http"):
+        token = (parse_qs(urlsplit(token).query).get(TOKEN_PARAM) or [""])[0]
+    try:
+        payload = _serializer(secret, salt).loads(token)
+    except BadSignature:
+        return None
+    if not isinstance(payload, dict) or not isinstance(payload.get("i"), str) or not isinstance(payload.get("w"), str):
+        return None
+    return payload["w"], payload["i"]
+
+
+def invite_url(base_url: str, worker_id: str, secret: str, *, max_age_s: int | None = None, path: str = "/",
+               invite_id: str | None = None) -> str:
     """Return the invite link for ``worker_id``: ``<base_url><path>?token=<signed token>``."""
-    token = make_invite_token(worker_id, secret, max_age_s=max_age_s)
+    token = make_invite_token(worker_id, secret, max_age_s=max_age_s, invite_id=invite_id)
     return f"{base_url.rstrip('/')}/{path.lstrip('/')}?{urlencode({TOKEN_PARAM: token})}"
 
 
@@ -127,7 +166,7 @@ class SelfHostedPlatform(CrowdPlatform):
         if not isinstance(token, str) or len(token) > 512:
             msg = "This invitation link is not valid. Please use the exact link you were sent."
             raise PlatformError(msg)
-        worker_id = read_invite_token(token, self._secret, max_age_s=self.max_age_s, salt=self._salt)
+        worker_id, invite_id = read_invite(token, self._secret, max_age_s=self.max_age_s, salt=self._salt)
         return Arrival(
             platform=self.name,
             worker_id=worker_id,
@@ -135,6 +174,7 @@ class SelfHostedPlatform(CrowdPlatform):
             external_assignment_id=None,
             external_task_id=None,
             submit_to=None,
+            invite_id=invite_id,
         )
 
     def completion(self, arrival: Arrival, *, local_assignment_id: str, answer: Mapping[str, str]) -> dict:
