@@ -54,8 +54,8 @@ osm: $(D)/osm/source.json ## fetch (Overpass) or locate the region's OSM data
 $(D)/osm/source.json: $(CFG) pipeline/osm.py pipeline/overpass.py | $(VENV)/.installed
 	$(STAGE) osm --region $(REGION)
 
-graph: $(D)/graph/stats.json ## build the densified directed city graph, buildings and POIs (+ map.png)
-$(D)/graph/stats.json: $(D)/osm/source.json $(CFG) pipeline/graph.py pipeline/osm.py pipeline/config.py | $(VENV)/.installed
+graph: $(D)/graph/stats.json ## build the densified directed city graph, buildings and POIs (+ map.png, graph.graphml for osmnx)
+$(D)/graph/stats.json: $(D)/osm/source.json $(CFG) pipeline/graph.py pipeline/_graphml.py pipeline/osm.py pipeline/config.py | $(VENV)/.installed
 	$(STAGE) graph --region $(REGION)
 
 routes: $(D)/routes.jsonl ## sample routes: K-means source/destination, A* path (+ routes.png)
@@ -110,9 +110,9 @@ $(D)/curated/descriptions.jsonl: $(D)/crowd/descriptions.jsonl $(D)/graph/stats.
 VERSION ?= v1
 # The demo's simulated descriptions are never reviewed by a person, so it exports
 # with ALLOW_UNREVIEWED=1; the datasheet and manifest record that.
-export: $(D)/release/$(VERSION)/checksums.sha256 ## write the versioned release (ALLOW_UNREVIEWED=1 to include pending reviews)
-$(D)/release/$(VERSION)/checksums.sha256: $(D)/curated/descriptions.jsonl $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/panos/summary.json $(D)/graph/stats.json $(CFG) pipeline/export.py pipeline/splits.py pipeline/memory.py pipeline/env.py pipeline/_stats.py pipeline/_release_schema.py | $(VENV)/.installed
-	$(STAGE) export --region $(REGION) --version $(VERSION) $(if $(ALLOW_UNREVIEWED),--allow-unreviewed)
+export: $(D)/release/$(VERSION)/checksums.sha256 ## write the versioned release (ALLOW_UNREVIEWED=1 to include pending reviews, RELEASE_URL=https://... its web page)
+$(D)/release/$(VERSION)/checksums.sha256: $(D)/curated/descriptions.jsonl $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/panos/summary.json $(D)/graph/stats.json $(CFG) pipeline/export.py pipeline/splits.py pipeline/memory.py pipeline/env.py pipeline/_stats.py pipeline/_release_schema.py pipeline/_croissant.py pipeline/_hfcard.py pipeline/_graphml.py | $(VENV)/.installed
+	$(STAGE) export --region $(REGION) --version $(VERSION) $(if $(ALLOW_UNREVIEWED),--allow-unreviewed) $(if $(RELEASE_URL),--url $(RELEASE_URL))
 
 # The random walk (20 walks per episode, every split: a walk learns nothing, so
 # all 12 demo routes count) and the shortest-path oracle, beside the paper's

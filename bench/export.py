@@ -129,6 +129,11 @@ def synthesize_region(
         geometry=[box(blon[0], blat[0], blon[1], blat[1]), box(blon[0], blat[0], blon[1] + 1e-5, blat[1])], crs="EPSG:4326")
     with _io.atomic_path(root / "graph" / "buildings.parquet") as tmp:
         buildings.to_parquet(tmp, index=False)
+    tlat, tlon = proj.to_latlon(np.array([10.0, 30.0, 50.0]), np.array([3.0, 3.0, 3.0]))  # street trees, as the graph stage writes them
+    trees = gpd.GeoDataFrame({"osm_id": np.arange(3, dtype=np.int64) + 20_000},
+                             geometry=[Point(a, b) for a, b in zip(tlon, tlat)], crs="EPSG:4326")
+    with _io.atomic_path(root / "graph" / "trees.parquet") as tmp:
+        trees.to_parquet(tmp, index=False)
 
     routes, seqs, lms, descs, index_rows = [], [], [], [], []
     seen_pano = set()

@@ -1,7 +1,9 @@
 """Atomic file output: every artifact is written to a temporary file, then renamed.
 
 A crash, a kill or a full disk therefore never leaves a half-written artifact
-under its final name.
+under its final name. The renamed file gets the mode a plain ``open()`` would
+give it under the process umask (``0o666 & ~umask``), not the 0600 of the
+temporary file, unless the caller asks for another ``mode`` (a secret: 0600).
 """
 
 from __future__ import annotations
@@ -17,9 +19,33 @@ from typing import Any, Iterable, Iterator
 import pandas as pd
 
 
+def current_umask() -> int:
+    """Return the process umask without changing it (Linux ``/proc``; elsewhere set and restore it)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def default_file_mode() -> int:
+    """The mode ``open(path, "w")`` gives a new file under the current umask."""
+    return 0o666 & ~current_umask()
+
+
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, *, suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it over ``path`` on success."""
+def atomic_path(path: str | os.PathLike, *, suffix: str | None = None, mode: int | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it over ``path`` on success.
+
+    Before the rename the file gets ``mode``, by default what ``open()`` would
+    give it under the umask (the temporary file itself is created 0600, so a
+    secret written with ``mode=0o600`` is never readable by others).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sfx = suffix if suffix is not None else "".join(path.suffixes)
@@ -28,6 +54,7 @@ def atomic_path(path: str | os.PathLike, *, suffix: str | None = None) -> Iterat
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, default_file_mode() if mode is None else mode)
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -35,17 +62,17 @@ def atomic_path(path: str | os.PathLike, *, suffix: str | None = None) -> Iterat
         raise
 
 
-def write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (fsync before the rename)."""
-    with atomic_path(path) as tmp:
+def write_bytes(path: str | os.PathLike, data: bytes, *, mode: int | None = None) -> None:
+    """Write ``data`` to ``path`` atomically (fsync before the rename); ``mode`` as in :func:`atomic_path`."""
+    with atomic_path(path, mode=mode) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
 
 
-def write_text(path: str | os.PathLike, text: str) -> None:
-    write_bytes(path, text.encode("utf-8"))
+def write_text(path: str | os.PathLike, text: str, *, mode: int | None = None) -> None:
+    write_bytes(path, text.encode("utf-8"), mode=mode)
 
 
 def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> None:
@@ -93,3 +120,22 @@ def write_parquet(path: str | os.PathLike, df: pd.DataFrame) -> None:
     """Write a DataFrame (or GeoDataFrame) to Parquet atomically."""
     with atomic_path(path) as tmp:
         df.to_parquet(tmp, index=False)
+
+
+def publish_tree(root: str | os.PathLike, *, file_mode: int = 0o644, dir_mode: int = 0o755) -> None:
+    """Give every folder (``root`` included) ``dir_mode`` and every file ``file_mode``, whatever the umask.
+
+    For a tree other people, a web server or a tarball must read (a release).
+    Symbolic links are left as they are.
+    """
+    root = Path(root)
+    os.chmod(root, dir_mode)
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames:
+            p = os.path.join(dirpath, name)
+            if not os.path.islink(p):
+                os.chmod(p, dir_mode)
+        for name in filenames:
+            p = os.path.join(dirpath, name)
+            if not os.path.islink(p):
+                os.chmod(p, file_mode)

@@ -8,6 +8,8 @@ _num = {"type": "number"}
 _int = {"type": "integer"}
 _str = {"type": "string"}
 _heading = {"type": "number", "minimum": 0, "exclusiveMaximum": 360}
+#: Touchdown's headings: the integer degree of a link of graph/links.txt.
+_td_heading = {"type": "integer", "minimum": 0, "maximum": 359}
 
 _span = {
     "type": "object",
@@ -172,14 +174,14 @@ SUBROUTE = {
 
 TOUCHDOWN = {
     "type": "object",
-    "description": "Touchdown-compatible navigation record.",
+    "description": "Touchdown-compatible navigation record (touchdown/{train,dev,test}.json and .jsonl).",
     "required": ["route_id", "route_panoids", "navigation_text", "start_heading", "end_heading"],
     "properties": {
         "route_id": _str,
         "route_panoids": {"type": "array", "items": _str, "minItems": 1},
         "navigation_text": _str,
-        "start_heading": _num,
-        "end_heading": _num,
+        "start_heading": {**_td_heading, "description": "the integer heading of the route's first link (links.txt)"},
+        "end_heading": {**_td_heading, "description": "the integer heading of the route's last link (links.txt)"},
     },
 }
 

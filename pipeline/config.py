@@ -71,6 +71,42 @@ class RoutesConfig:
 
 
 @dataclass(frozen=True)
+class ReleaseConfig:
+    """Settings of the ``[release]`` section: where the release is published (read by the export)."""
+
+    #: The dataset's web page: Croissant's ``url`` and the dataset card's link. Empty = not published
+    #: yet (then croissant.json has no ``url``, which Croissant 1.1 requires for a published dataset).
+    url: str = ""
+
+
+def check_url(value: str, *, where: str) -> str:
+    """Return ``value`` when it is an absolute http(s) URL with a host; otherwise raise one ``ConfigError``."""
+    from urllib.parse import urlsplit
+
+    ok = isinstance(value, str) and not any(c.isspace() for c in value)
+    if ok:
+        try:
+            parts = urlsplit(value)
+            ok = parts.scheme in ("http", "https") and bool(parts.hostname) and parts.port != 0
+        except ValueError:  # e.g. a bad port or an unclosed IPv6 bracket
+            ok = False
+    if not ok:
+        msg = (f"{where} must be an absolute http(s) URL such as 'https://huggingface.co/datasets/ORG/NAME', "
+               f"got {value!r}; fix it or leave it out.")
+        raise ConfigError(msg)
+    return value
+
+
+def release_config(region: "RegionConfig") -> ReleaseConfig:
+    """Read and check the ``[release]`` section of a region config."""
+    where = f"{region._where()} [release]"
+    cfg = dataclass_from_section(ReleaseConfig, region.section("release"), where=where)
+    if cfg.url:
+        check_url(cfg.url, where=f"{where} url")
+    return cfg
+
+
+@dataclass(frozen=True)
 class RegionConfig:
     name: str
     description: str = ""

@@ -13,8 +13,10 @@ release record id itself (``desc-...-0`` for a full route, ``desc-...-0/L2-1``
 for a 2-landmark sub-route): one record is one instruction, so R2R's
 ``<path_id>_<k>`` has nothing left to encode, and a single file can hold every
 level. ``id`` is read as a synonym (the earlier JSON-lines format). A
-trajectory item may also be an R2R ``[node_id, heading, elevation]`` triple;
-only the node is used. Instead of ``trajectory`` an entry may give
+trajectory item is a node id (an int or its digits), a panorama id of the
+release (Touchdown's ``route_panoids``, so a Touchdown-style trajectory of
+pano ids scores as it is), or an R2R ``[node_id, heading, elevation]`` triple
+of either; only the node is used. Instead of ``trajectory`` an entry may give
 ``actions`` (0-8), rolled out from the start node and heading with
 ``--mode`` and ``--no-road`` (see :mod:`pipeline.env`).
 
@@ -22,7 +24,10 @@ Every trajectory is checked before anything is scored: its instr_id is a
 record of the split, appears once, it starts at the start node, every node
 exists and every move is an edge. All problems are collected and reported in
 one line that names the file. Ids of the split at a level not asked for are
-skipped; records without a prediction are counted as ``missing``.
+skipped. A record without a prediction is ``missing`` and, as leaderboards do,
+scores as a failure (SR and SPL 0, NE the start's distance to the goal);
+``--only-submitted`` scores only the submitted episodes and says so. ``--out``
+holds every episode's metrics (``per_episode``).
 
 Budget: a trajectory longer than the ground truth x (1 + ``extra``) metres
 is cut to its longest prefix within the budget (paper section 5: 30% extra).
@@ -34,7 +39,8 @@ Definitions (/work/shared/DESIGN.md, "Metrics"), per episode, then averaged:
   the final node to the goal; ``ne_graph_m`` is the same along the graph.
 * **Success** ``success``: NE <= ``threshold_m`` (100 m in the paper).
 * **SPL**: S * l / max(p, l), l the shortest-path length start -> goal along
-  the graph, p the length of the (truncated) trajectory.
+  the graph, p the length of the (truncated) trajectory; ``path_length_m`` is
+  that p as walked (a path that stops short is shorter than l).
 * **Steps** ``steps``: moves made (all episodes; ``steps_success``: over
   successful episodes only, the paper's wording).
 * **TC** (Touchdown): the final node is the goal or joined to it by an edge.
@@ -59,6 +65,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -134,14 +141,21 @@ class Scores:
 
     ``golds[e]`` and ``preds[e]`` are node sequences. A prediction must start
     at its gold start node and move along edges; anything else raises
-    ``ValueError``.
+    ``ValueError``. ``missing[e]`` marks an episode with no prediction (its
+    ``preds[e]`` is the start node alone): it scores as a failure, SR, SPL,
+    TC, SED, nDTW and SDTW 0, with NE, SPD and ``ne_graph_m`` the start's
+    distance to the goal and no steps, as leaderboards score a missing entry.
     """
 
-    def __init__(self, graph: Graph, golds, preds):
+    def __init__(self, graph: Graph, golds, preds, missing=None):
         from . import _navkernels as K
 
         if len(golds) != len(preds):
             msg = f"golds and preds must pair up, got {len(golds):,} and {len(preds):,}."
+            raise ValueError(msg)
+        self.missing = np.zeros(len(golds), dtype=bool) if missing is None else np.asarray(missing, dtype=bool)
+        if self.missing.shape != (len(golds),):
+            msg = f"missing must flag each of the {len(golds):,} episodes, got shape {self.missing.shape}."
             raise ValueError(msg)
         self.graph = graph
         self.gptr, self.gold = _flatten(golds, "ground-truth route")
@@ -195,8 +209,8 @@ class Scores:
         idx = self.pptr[:-1] + keep - 1
         ne = self.ne_at[idx]
         s = (ne <= threshold_m + 1e-6).astype(float)  # 1 micrometre of rounding in the great-circle distance
-        l, p = self.shortest_m, self.cum_m[idx]
-        p = np.where(p <= l * (1.0 + _EPS) + _EPS, l, p)  # the shortest path up to rounding counts as shortest
+        l, walked = self.shortest_m, self.cum_m[idx]
+        p = np.where(walked <= l * (1.0 + _EPS) + _EPS, l, walked)  # SPL: the shortest path up to rounding is shortest
         denom = np.maximum(p, l)
         with np.errstate(invalid="ignore", divide="ignore"):
             spl = np.where(denom > 0, s * l / np.where(denom > 0, denom, 1.0), s)
@@ -204,9 +218,13 @@ class Scores:
         tc = self.tc_at[idx].astype(float)
         sed = tc * (1.0 - self.lev_at[idx] / np.maximum(self.glen, keep))
         steps = (keep - 1).astype(float)
-        return {"spl": spl, "ne_m": ne, "steps": steps, "success": s, "tc": tc, "spd_m": self.graph_m[idx], "sed": sed,
-                "ndtw": ndtw, "sdtw": s * ndtw, "ne_graph_m": self.graph_m[idx], "path_length_m": p,
-                "shortest_m": l.copy(), "truncated": (keep < self.plen).astype(float)}
+        out = {"spl": spl, "ne_m": ne, "steps": steps, "success": s, "tc": tc, "spd_m": self.graph_m[idx], "sed": sed,
+               "ndtw": ndtw, "sdtw": s * ndtw, "ne_graph_m": self.graph_m[idx], "path_length_m": walked.copy(),
+               "shortest_m": l.copy(), "truncated": (keep < self.plen).astype(float)}
+        if self.missing.any():  # no prediction: a failure, whatever the start's distance to the goal
+            for k in ("spl", "success", "tc", "sed", "ndtw", "sdtw"):
+                out[k] = np.where(self.missing, 0.0, out[k])
+        return out
 
 
 def score_trajectories(graph: Graph, golds, preds) -> Scores:
@@ -284,30 +302,52 @@ def read_predictions(path: str | Path) -> tuple[list, str]:
     return _io.read_jsonl(path), "line"
 
 
-def _as_node_list(traj) -> list[int] | None:
-    """Return the node ids of a trajectory (ints, or R2R [node, heading, elevation] items), or None if malformed."""
+_DIGITS = re.compile(r"[0-9]+")
+
+
+def trajectory_nodes(traj, panoids: dict[str, int] | None = None) -> tuple[list[int] | None, str | None]:
+    """Return ``(node ids, None)`` for a trajectory, or ``(None, what is wrong)``.
+
+    An item is a node id (an int, or its digits as a string), a panorama id
+    of the release (``panoids``: Touchdown's ``route_panoids`` of
+    ``graph/nodes.txt``, or any ``pano_id`` of ``panos/index.parquet``), or an
+    R2R ``[viewpoint, heading, elevation]`` triple of either. A string that is
+    a panorama id is read as one, else as node digits.
+    """
     if not isinstance(traj, list) or not traj:
-        return None
+        return None, "'trajectory' must be a non-empty list of node ids or panorama ids"
     out = []
-    for x in traj:
+    for k, x in enumerate(traj, 1):
         if isinstance(x, list) and x:
             x = x[0]  # R2R: [viewpoint, heading, elevation]
         if isinstance(x, float) and x.is_integer():
             x = int(x)
+        if isinstance(x, str):
+            if panoids and x in panoids:
+                out.append(int(panoids[x]))
+                continue
+            if _DIGITS.fullmatch(x):
+                out.append(int(x))
+                continue
+            return None, (f"trajectory item {k}, {x!r}, is neither a node id nor a panorama id of this release "
+                          "(use routes/*.jsonl 'nodes' or touchdown/*.json 'route_panoids')")
         if isinstance(x, bool) or not isinstance(x, int):
-            return None
+            return None, f"trajectory item {k}, {x!r}, is not a node id (int) or a panorama id (string)"
         out.append(x)
-    return out
+    return out, None
 
 
 def validate_predictions(entries: list, records: dict, graph: Graph, *, source: str, unit: str = "entry",
                          skip: frozenset = frozenset(), mode: str = "relative", no_road: str = "nearest",
-                         limit: int = 5) -> tuple[list[tuple[object, list[int]]], int]:
+                         limit: int = 5, panoids: dict[str, int] | None = None
+                         ) -> tuple[list[tuple[object, list[int]]], int]:
     """Check every prediction against ``records`` (id -> record) and the graph; return (record, trajectory) pairs.
 
     Every problem is collected first; then one ``InputFileError`` names
     ``source`` and lists the first ``limit`` of them. Ids in ``skip`` (records
     of the split at levels not asked for) are passed over; their count is returned.
+    ``panoids`` (panorama id -> node) lets a trajectory name panoramas
+    (:func:`trajectory_nodes`).
     """
     from . import _navkernels as K
     from ._errors import InputFileError
@@ -341,9 +381,9 @@ def validate_predictions(entries: list, records: dict, graph: Graph, *, source: 
             continue
         start = int(r.nodes[0])
         if "trajectory" in p:
-            traj = _as_node_list(p["trajectory"])
+            traj, why = trajectory_nodes(p["trajectory"], panoids)
             if traj is None:
-                problems.append((i, f"{loc} ({iid!r}): 'trajectory' must be a non-empty list of node ids"))
+                problems.append((i, f"{loc} ({iid!r}): {why}"))
                 continue
         elif "actions" in p:
             acts = p["actions"]
@@ -441,7 +481,9 @@ def build_report(scores: Scores, levels: np.ndarray, repeats: np.ndarray, *, wan
     for key, m in masks.items():
         row = mean_metrics(per, m)
         row["episodes"] = int(m.sum()) // n_rep
-        row["missing"] = max(gold_counts.get(key, 0) - row["episodes"], 0)
+        # Submitted = scored minus the missing ones scored as failures; missing = the level's records not submitted.
+        row["submitted"] = row["episodes"] - int((m & scores.missing).sum()) // n_rep
+        row["missing"] = max(gold_counts.get(key, 0) - row["submitted"], 0)
         if n_rep > 1 and m.any():
             row["repeats"] = n_rep
             row["sd_over_repeats"] = {k: float(np.std([np.mean(per[k][m & (repeats == j)]) for j in range(n_rep)]))
@@ -467,7 +509,7 @@ def format_table(report: dict, *, paper: bool = False) -> str:
     cols = [("SPL%", "spl", 100, 2), ("NE m", "ne_m", 1, 1), ("steps", "steps", 1, 1), ("SR%", "success", 100, 1),
             ("TC%", "tc", 100, 1), ("SPD m", "spd_m", 1, 1), ("SED%", "sed", 100, 1), ("nDTW%", "ndtw", 100, 1),
             ("SDTW%", "sdtw", 100, 1)]
-    head = f"{'level':<6}{'episodes':>9}" + "".join(f"{c[0]:>9}" for c in cols)
+    head = f"{'level':<6}{'episodes':>9}" + "".join(f"{c[0]:>9}" for c in cols) + f"{'missing':>9}"
     if paper:
         head += f"{'paper SPL%':>12}{'paper NE m':>12}{'paper steps':>12}"
     lines = [head]
@@ -476,11 +518,19 @@ def format_table(report: dict, *, paper: bool = False) -> str:
         for _, k, scale, nd in cols:
             v = row.get(k)
             line += f"{v * scale:>9.{nd}f}" if v is not None else f"{'-':>9}"
+        line += f"{row.get('missing', 0):>9,}"
         if paper:
             ref = PAPER_RANDOM.get(key, {})
             line += "".join(f"{ref[k] * s:>12.{nd}f}" if k in ref else f"{'-':>12}"
                             for k, s, nd in (("spl", 100, 2), ("ne_m", 1, 1), ("steps", 1, 1)))
         lines.append(line)
+    miss = report.get("missing") or {}
+    if miss.get("scored_as") == "failure" and miss.get("count"):
+        lines.append(f"missing: {miss['count']:,} episodes without a prediction are scored as failures "
+                     "(SR 0, SPL 0, NE = start-to-goal distance); --only-submitted scores only the submitted ones")
+    elif miss.get("scored_as") is None and "count" in miss:
+        lines.append(f"only submitted episodes are scored (--only-submitted): {miss['count']:,} episodes without a "
+                     "prediction are left out of these means")
     return "\n".join(lines)
 
 
@@ -533,8 +583,13 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
                      predictions: str | Path | None = None, baseline: str | None = None, seed: int = 0,
                      repeats: int = 1, extra: float = DEFAULT_EXTRA, threshold_m: float = DEFAULT_THRESHOLD_M,
                      mode: str = "relative", no_road: str = "nearest", graph: Graph | None = None,
-                     sweeps: bool = True) -> dict:
-    """Score a predictions file (or a baseline) on ``split`` of a release; return the report."""
+                     sweeps: bool = True, only_submitted: bool = False) -> dict:
+    """Score a predictions file (or a baseline) on ``split`` of a release; return the report.
+
+    Records of the split (at the levels asked for) without a prediction are
+    scored as failures (see :class:`Scores`), unless ``only_submitted``.
+    ``report["per_episode"]`` lists every scored episode.
+    """
     from ._errors import ConfigError
     from .release import Release, load_release
 
@@ -557,7 +612,7 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
     if repeats < 1 or (repeats > 1 and baseline != "random"):
         msg = f"repeats must be 1, or more for the random baseline only; got {repeats!r}."
         raise ConfigError(msg)
-    pairs, rep, skipped = [], [], 0
+    pairs, rep, skipped, absent = [], [], 0, []
     if baseline is not None:
         recs = list(records.values())
         for j in range(repeats):
@@ -575,15 +630,35 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
         source = f"baseline {baseline}" + (f" (seed {seed}" + (f", {repeats} repeats)" if repeats > 1 else ")")
                                             if baseline == "random" else "")
     else:
+        from ._errors import InputFileError
+        from ._touchdown import panoid_nodes
+
         entries, unit = read_predictions(predictions)
         pairs, skipped = validate_predictions(entries, records, graph, source=repr(str(predictions)), unit=unit,
-                                              skip=others, mode=mode, no_road=no_road)
+                                              skip=others, mode=mode, no_road=no_road, panoids=panoid_nodes(rel.root))
+        given = {r.id for r, _ in pairs}
+        absent = [r for r in records.values() if r.id not in given]
+        if only_submitted and not pairs:
+            msg = (f"{str(predictions)!r} holds no prediction for a record of the {split} split at levels "
+                   f"{', '.join(levels)}; nothing to score (drop --only-submitted to score all as failures).")
+            raise InputFileError(msg)
+        if not only_submitted:  # a missing episode stays at its start and scores as a failure
+            pairs += [(r, [int(r.nodes[0])]) for r in absent]
         rep = [0] * len(pairs)
         source = str(predictions)
-    scores = Scores(graph, [[int(x) for x in r.nodes] for r, _ in pairs], [t for _, t in pairs])
+    missing = np.zeros(len(pairs), dtype=bool)
+    if absent and not only_submitted:
+        missing[len(pairs) - len(absent):] = True
+    scores = Scores(graph, [[int(x) for x in r.nodes] for r, _ in pairs], [t for _, t in pairs], missing=missing)
     report = build_report(scores, np.array([r.level for r, _ in pairs], dtype=np.int64), np.array(rep, dtype=np.int64),
                           wanted=tuple(levels), gold_counts=gold_counts, extra=extra, threshold_m=threshold_m,
                           sweeps=sweeps)
+    report["per_episode"] = per_episode(scores, pairs, rep, extra=extra, threshold_m=threshold_m,
+                                        with_repeat=repeats > 1)
+    report["missing"] = {"count": len(absent), "scored_as": None if only_submitted else "failure",
+                         "rule": ("left out (--only-submitted)" if only_submitted else
+                                  "scored as failures: SR, SPL, TC, SED, nDTW, SDTW 0; NE, SPD = the start's distance "
+                                  "to the goal; 0 steps")}
     report = {"release": str(rel.root), "split": split, "predictions": source, "skipped_other_levels": skipped,
               "settings": {"extra": extra, "threshold_m": threshold_m, "mode": mode, "no_road": no_road,
                            "seed": seed if baseline == "random" else None, "repeats": repeats},
@@ -595,6 +670,29 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
     if baseline == "random":
         report["paper_random"] = PAPER_RANDOM
     return report
+
+
+def _json_number(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def per_episode(scores: Scores, pairs, repeats, *, extra: float | None, threshold_m: float,
+                with_repeat: bool = False) -> list[dict]:
+    """Return one row per scored episode: ``id``, ``level``, ``submitted``, ``success`` and its ``metrics``."""
+    per = scores.at(extra=extra, threshold_m=threshold_m)
+    cols = {k: per[k].tolist() for k in METRICS}
+    out = []
+    for e, ((r, _), j) in enumerate(zip(pairs, repeats)):
+        m = {k: _json_number(cols[k][e]) for k in METRICS}
+        m["steps"] = int(m["steps"])
+        m["truncated"] = bool(m["truncated"])
+        row = {"id": r.id, "level": int(r.level), "submitted": not bool(scores.missing[e]),
+               "success": bool(cols["success"][e] > 0), "metrics": m}
+        if with_repeat:
+            row["repeat"] = int(j)
+        out.append(row)
+    return out
 
 
 # --------------------------------------------------------------------------- the stage
@@ -618,7 +716,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="when no road lies in an action's sector: take the nearest road, or stay")
     parser.add_argument("--seed", type=int, default=0, help="random baseline seed (default 0)")
     parser.add_argument("--repeats", type=int, default=1, help="random baseline: walks per episode, averaged")
-    parser.add_argument("--out", type=Path, default=None, help="write the metrics as JSON here")
+    parser.add_argument("--only-submitted", action="store_true",
+                        help="score only the episodes the predictions give (default: a missing one is a failure)")
+    parser.add_argument("--out", type=Path, default=None, help="write the metrics as JSON here (with per-episode results)")
     parser.add_argument("--plots", type=Path, default=None,
                         help="folder for the figure (default: beside --out as <out>.png)")
 
@@ -638,7 +738,8 @@ def run(args: argparse.Namespace) -> int:
     levels = LEVEL_KEYS if args.level is None else (args.level,)
     report = evaluate_release(args.release, split=args.split, levels=levels, predictions=args.predictions,
                               baseline=args.baseline, seed=args.seed, repeats=args.repeats, extra=args.extra,
-                              threshold_m=args.threshold, mode=args.mode, no_road=args.no_road)
+                              threshold_m=args.threshold, mode=args.mode, no_road=args.no_road,
+                              only_submitted=args.only_submitted)
     print(f"{report['predictions']} on {args.split} of {report['release']}: budget +{args.extra * 100:g}%, "
           f"threshold {args.threshold:g} m, {args.mode} actions")
     print(format_table(report, paper=args.baseline == "random"))
@@ -650,8 +751,9 @@ def run(args: argparse.Namespace) -> int:
         plot_sweeps(report["sweeps"], figure, title=f"{report['predictions']}, {args.split} split")
     lv = report["levels"]
     allrow = lv.get("all") or next(iter(lv.values()))
-    log.info("Scored %s episodes (%s missing, %s at other levels skipped): SPL %.2f%%, NE %s m, SR %.1f%%%s",
-             f"{allrow['episodes']:,}", f"{allrow['missing']:,}", f"{report['skipped_other_levels']:,}",
+    log.info("Scored %s episodes (%s missing, %s; %s at other levels skipped): SPL %.2f%%, NE %s m, SR %.1f%%%s",
+             f"{allrow['episodes']:,}", f"{allrow['missing']:,}",
+             "left out" if args.only_submitted else "scored as failures", f"{report['skipped_other_levels']:,}",
              100 * (allrow["spl"] or 0.0), f"{allrow['ne_m'] or 0.0:,.1f}", 100 * (allrow["success"] or 0.0),
              f"; wrote {args.out}" + (f" and {figure}" if figure else "") if args.out else
              (f"; wrote {figure}" if figure else ""))

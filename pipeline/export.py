@@ -11,10 +11,12 @@ ones (recorded in the manifest and the datasheet); ``rejected`` ones never go
 out. Routes without landmarks or without a panorama sequence are left out too.
 
 The export is deterministic: the same inputs give byte-identical files, except
-``manifest.json``'s ``created_at``. ``manifest.json`` is therefore the one file
-left out of ``checksums.sha256``. The release is assembled in a temporary
-folder beside the target and renamed into place, so a crash never leaves half
-a release.
+``manifest.json``'s ``created_at`` (and so the manifest's line in
+``checksums.sha256``, which lists every file but itself; the manifest holds
+no release file's hash, so nothing is circular). The release is assembled in a
+temporary folder beside the target and renamed into place, so a crash never
+leaves half a release; its files are made 0644 and its folders 0755 whatever
+the umask, so other users, a web server or a tarball can read it.
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ def pseudonym_key(region_dir: Path) -> tuple[bytes, str]:
 
         from ._io import write_text
 
-        write_text(p, secrets.token_hex(32) + "\n")
+        write_text(p, secrets.token_hex(32) + "\n", mode=0o600)  # never readable by others, not even briefly
         os.chmod(p, 0o600)
     return p.read_text(encoding="utf-8").strip().encode("utf-8"), "key file data/<region>/secrets/pseudonym.key"
 
@@ -433,6 +435,26 @@ def link_pois(pois_path: Path, nodes, edges) -> "object":
     return out.reset_index(drop=True)
 
 
+def write_map_gpkg(out: Path, records: list[dict], subroutes: list[dict]) -> dict[str, int]:
+    """Write ``map.gpkg`` (routes, landmarks, panoramas, POIs, nodes, edges; see pipeline/_gis.py) from the release.
+
+    Reads back what the export already wrote in ``out`` (``graph/*.parquet``,
+    ``panos/index.parquet``), so the map shows exactly the released data.
+    """
+    import geopandas as gpd
+    import pandas as pd
+
+    from . import _gis
+
+    layers = {"routes": _gis.routes_frame(records, subroutes), "landmarks": _gis.landmarks_frame(records),
+              "panoramas": _gis.panoramas_frame(pd.read_parquet(out / "panos" / "index.parquet"))}
+    if (out / "graph" / "pois.parquet").exists():
+        layers["pois"] = gpd.read_parquet(out / "graph" / "pois.parquet")
+    layers["nodes"] = gpd.read_parquet(out / "graph" / "nodes.parquet")
+    layers["edges"] = gpd.read_parquet(out / "graph" / "edges.parquet")
+    return _gis.write_map(out / "map.gpkg", layers)
+
+
 def node_panoids(n_nodes: int, panos) -> list[str]:
     """Return one Touchdown panoid per graph node: its first panorama id, else ``node-<id>``."""
     ids = [f"node-{i}" for i in range(n_nodes)]
@@ -444,35 +466,35 @@ def node_panoids(n_nodes: int, panos) -> list[str]:
 
 
 def write_graph(out: Path, inputs: Inputs) -> dict:
-    """Write graph/ as Parquet plus Touchdown-style nodes.txt and links.txt."""
-    import pyarrow as pa
+    """Write graph/ as GeoParquet 1.1 (EPSG:4326, see pipeline/_gis.py) plus Touchdown-style nodes.txt and links.txt."""
+    from . import _gis
 
     nodes, edges = inputs.nodes.sort_values("node_id"), inputs.edges.sort_values(["u", "v"])
     g = out / "graph"
     g.mkdir(parents=True, exist_ok=True)
-    _write_parquet_table(g / "nodes.parquet", pa.Table.from_pandas(nodes, preserve_index=False))
-    _write_parquet_table(g / "edges.parquet", pa.Table.from_pandas(edges, preserve_index=False))
+    _gis.write_geoparquet(g / "nodes.parquet", _gis.nodes_frame(nodes))
+    _gis.write_geoparquet(g / "edges.parquet", _gis.edges_frame(edges, nodes))
     n_pois = 0
     if inputs.pois_path is not None:
+        _gis.check_geoparquet(inputs.pois_path, "POIs")
         pois = link_pois(inputs.pois_path, nodes, edges)
         pois = pois.sort_values([c for c in ("osm_id",) if c in pois.columns] or list(pois.columns[:1]))
-        _write_parquet_table(g / "pois.parquet", pa.Table.from_pandas(pois, preserve_index=False))
+        _gis.write_geoparquet(g / "pois.parquet", _gis.latlon_points_frame(pois))
         n_pois = len(pois)
-    buildings = inputs.graph_dir / "buildings.parquet"
-    if buildings.exists():
-        shutil.copyfile(buildings, g / "buildings.parquet")  # GeoParquet as the graph stage wrote it
-    panoid = node_panoids(len(nodes), inputs.panos)
-    yaw = np.zeros(len(nodes))
-    first = inputs.panos.sort_values("pano_id").drop_duplicates("node_id")
-    yaw[first["node_id"].to_numpy(dtype=np.int64)] = first["heading_deg"].to_numpy(dtype=float)
-    lines = ["panoid,yaw,lat,lng"]
-    lat, lon = nodes["lat"].to_numpy(), nodes["lon"].to_numpy()
-    lines += [f"{panoid[i]},{yaw[i]:.2f},{lat[i]:.7f},{lon[i]:.7f}" for i in range(len(nodes))]
-    (g / "nodes.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    eu, ev, eb = edges["u"].to_numpy(), edges["v"].to_numpy(), edges["bearing_deg"].to_numpy()
-    links = ["start,heading,end"] + [f"{panoid[a]},{h:.2f},{panoid[b]}" for a, b, h in zip(eu, ev, eb)]
-    (g / "links.txt").write_text("\n".join(links) + "\n", encoding="utf-8")
-    return {"nodes": len(nodes), "edges": len(edges), "pois": n_pois, "panoid": panoid}
+    n_trees = 0
+    for name, what in (("buildings.parquet", "buildings"), ("trees.parquet", "trees")):
+        src = inputs.graph_dir / name
+        if src.exists():  # re-written, so every layer is GeoParquet 1.1 whatever version the graph stage wrote
+            layer = _gis.read_geoparquet(src, what)
+            _gis.write_geoparquet(g / name, layer.sort_values("osm_id") if "osm_id" in layer.columns else layer)
+            n_trees = len(layer) if what == "trees" else n_trees
+    from . import _touchdown
+
+    # Touchdown's own format (graph/nodes.txt, links.txt: no header, integer distinct headings) + *_precise.csv.
+    td = _touchdown.for_inputs(inputs)
+    td.write(g)
+    panoid = td.panoid
+    return {"nodes": len(nodes), "edges": len(edges), "pois": n_pois, "trees": n_trees, "panoid": panoid}
 
 
 # --------------------------------------------------------------------------- panoramas
@@ -624,42 +646,25 @@ def _semver(version: str) -> str:
     return ".".join(g or "0" for g in m.groups()) if m else "0.0.0"
 
 
-def croissant_metadata(out: Path, *, region: str, version: str, description: str) -> dict:
-    """Build croissant.json (JSON-LD) for the Parquet view and the JSONL files, and validate it."""
-    import mlcroissant as mlc
+def release_licenses(providers) -> list[str]:
+    """The release's licences (URLs): ODbL for everything derived from OSM, plus CC-BY-SA 4.0 with Mapillary imagery."""
+    return [ODBL] + ([CC_BY_SA] if "mapillary" in set(providers) else [])
 
-    dtype = {"string": mlc.DataType.TEXT, "double": mlc.DataType.FLOAT, "int64": mlc.DataType.INTEGER}
-    dist, record_sets = [], []
-    for split in SPLITS:
-        rel = f"parquet/{split}.parquet"
-        fid = f"parquet-{split}"
-        dist.append(mlc.FileObject(id=fid, name=fid, content_url=rel, encoding_formats=["application/x-parquet"],
-                                   sha256=_sha256(out / rel), description=f"Flat Parquet view of the {split} routes."))
-        fields = []
-        for name, t in PARQUET_COLUMNS:
-            is_list = t.startswith("list<")
-            base = t[5:-1] if is_list else t
-            kw = {"is_array": True, "array_shape": "-1"} if is_list else {}
-            fields.append(mlc.Field(id=f"{split}/{name}", name=name, data_types=[dtype[base]],
-                                    source=mlc.Source(file_object=fid, extract=mlc.Extract(column=name)), **kw))
-        record_sets.append(mlc.RecordSet(id=split, name=split, description=f"{split} routes, one per description.",
-                                         fields=fields))
-    for split in SPLITS:
-        rel = f"routes/{split}.jsonl"
-        dist.append(mlc.FileObject(id=f"routes-{split}", name=f"routes-{split}", content_url=rel,
-                                   encoding_formats=["application/jsonlines"], sha256=_sha256(out / rel),
-                                   description=f"Full {split} route records (schema.json #/$defs/route)."))
-    md = mlc.Metadata(
-        name=f"talk2nav-{region}", description=description, version=_semver(version),
-        url="https://github.com/talk2nav-toolkit", license=[ODBL], cite_as=(
+
+def croissant_metadata(out: Path, *, region: str, version: str, description: str, url: str | None = None,
+                       licenses: list[str] | None = None) -> dict:
+    """Build croissant.json (Croissant 1.1, JSON-LD) describing every data file of the release in ``out``.
+
+    One FileObject and one RecordSet per file (pipeline/_croissant.py); ``url`` is
+    the dataset's web page (``--url`` / ``[release] url``), left out when not given.
+    """
+    from . import _croissant
+
+    return _croissant.croissant_metadata(
+        out, name=f"talk2nav-{region}", description=description, version=_semver(version),
+        licenses=licenses or [ODBL], url=url, cite_as=(
             "Vasudevan, Dai, Van Gool. Talk2Nav: Long-Range Vision-and-Language Navigation with Dual "
-            "Attention and Spatial Memory. IJCV 2021."), date_published="2026-01-01",
-        distribution=dist, record_sets=record_sets)
-    errors = md.issues.errors
-    if errors:
-        msg = f"The Croissant metadata is invalid: {sorted(errors)[:3]!r}."
-        raise RuntimeError(msg)
-    return md.to_json()
+            "Attention and Spatial Memory. IJCV 2021."), date_published="2026-01-01")
 
 
 def validate_croissant(path: Path) -> None:
@@ -813,8 +818,12 @@ def _export_release(
     config: ExportConfig | None = None,
     copy_images: bool | None = None,
     progress: bool = True,
+    url: str | None = None,
 ) -> dict:
-    """Export the release of ``region_dir`` into ``out_dir``; return a summary."""
+    """Export the release of ``region_dir`` into ``out_dir``; return a summary.
+
+    ``url`` is where the release is published (Croissant's ``url``, the dataset card's link).
+    """
     import datetime
 
     from tqdm import tqdm
@@ -836,6 +845,10 @@ def _export_release(
 
     cfg = config or ExportConfig()
     copy_images = cfg.copy_images if copy_images is None else copy_images
+    if url:
+        from .config import check_url
+
+        check_url(url, where="url")
     region_dir, out_dir = Path(region_dir), Path(out_dir)
     inputs = read_inputs(region_dir)
     lap("read")
@@ -900,13 +913,14 @@ def _export_release(
             check = val[kind]
             for r in recs:
                 problems.extend(f"{kind} {r['id']!r}: {m}" for m in check(r))
-        # Touchdown panoids are per graph node (graph/nodes.txt), so routes use the same ids as links.txt.
-        node_pid = node_panoids(len(coords), inputs.panos)
+        # Touchdown panoids are per graph node (graph/nodes.txt), so routes use the same ids as links.txt;
+        # start/end headings are the integer headings of the first/last link (pipeline/_touchdown.py).
+        from . import _touchdown
+
+        tdg = _touchdown.for_inputs(inputs)
         td = {s: [] for s in SPLITS}
         for r in records:
-            t = {"route_id": r["id"], "route_panoids": [node_pid[n] for n in r["nodes"]],
-                 "navigation_text": r["instruction"]["text"], "start_heading": r["start_heading"],
-                 "end_heading": r["end_heading"]}
+            t = tdg.record(r)
             problems.extend(f"touchdown {r['id']!r}: {m}" for m in val["touchdown"](t))
             td[r["split"]].append(t)
         if problems:
@@ -922,6 +936,8 @@ def _export_release(
             counts[s] = len(recs)
             _put(tmp / "routes" / f"{s}.jsonl", _jsonl_bytes(recs))
             _put(tmp / "touchdown" / f"{TOUCHDOWN_SPLITS[s]}.jsonl", _jsonl_bytes(td[s]))
+            # Touchdown's and ORAR's own name for the same JSON lines (their data/{train,dev,test}.json).
+            _put(tmp / "touchdown" / f"{TOUCHDOWN_SPLITS[s]}.json", _jsonl_bytes(td[s]))
             _write_parquet_table(tmp / "parquet" / f"{s}.parquet", parquet_table(recs))
             for k in (1, 2, 3):
                 _put(tmp / "levels" / str(k) / f"{s}.jsonl",
@@ -933,15 +949,28 @@ def _export_release(
             "splits": {s: ["levels/1/" + f"{s}.jsonl", "levels/2/" + f"{s}.jsonl", "levels/3/" + f"{s}.jsonl",
                            f"routes/{s}.jsonl"] for s in SPLITS},
             "counts": level_counts})
+        from . import _hfcard  # Parquet copies of levels/ and touchdown/ for the dataset card's configs
+
+        _hfcard.write_parquet_views(tmp, subroutes, {TOUCHDOWN_SPLITS[s]: td[s] for s in SPLITS})
 
         lap("write_records")
         graph = write_graph(tmp, inputs)
+        from . import _graphml  # the same graph for osmnx.load_graphml / networkx.read_graphml
+
+        _graphml.write_graphml(tmp / "graph" / "graph.graphml", inputs.nodes, inputs.edges, name=region, atomic=False)
+        graph["touchdown"] = tdg.stats()
+        if tdg.not_walkable:
+            log.warning("%s of %s Touchdown records enter a node with fewer than 2 links, which Touchdown's and "
+                        "ORAR's navigators refuse (e.g. %s); a pedestrian graph ([network] ignore_oneway = true) "
+                        "avoids that.", f"{len(tdg.not_walkable):,}", f"{len(records):,}",
+                        next(iter(sorted(tdg.not_walkable.items()))))
         lap("graph")
         used = {p for r in records for p in r["pano_ids"] if p}
         panos = write_panoramas(tmp, region_dir / "panos", inputs.panos, used, copy_images=bool(copy_images))
         if panos["missing_files"]:
             log.warning("%s panorama files named in panos/index.parquet do not exist; those panoramas are not included.",
                         f"{panos['missing_files']:,}")
+        write_map_gpkg(tmp, records, subroutes)
 
         lap("panoramas")
         stats = _stats.release_stats(records)
@@ -977,17 +1006,25 @@ def _export_release(
                                                        follows_summary=inputs.follows))
         desc = (f"Talk2Nav-style long-range outdoor vision-and-language navigation routes in {region}: "
                 f"{len(records):,} descriptions of 4-landmark routes with landmark and directional sub-descriptions.")
-        _io.write_json(tmp / "croissant.json", croissant_metadata(tmp, region=region, version=version, description=desc))
+        licenses = release_licenses(panos["providers"])
+        _io.write_json(tmp / "croissant.json", croissant_metadata(tmp, region=region, version=version, description=desc,
+                                                                  url=url, licenses=licenses))
         validate_croissant(tmp / "croissant.json")
+        from . import _hfcard  # README.md: the Hugging Face card (datasets.load_dataset(release_dir)), the datasheet as body
+
+        _io.write_text(tmp / "README.md", _hfcard.dataset_card(
+            tmp, pretty_name=f"Talk2Nav-style navigation routes: {region} {version}", licenses=licenses,
+            datasheet=(tmp / "DATASHEET.md").read_text(encoding="utf-8"), url=url))
         lap("croissant")
 
-        files = sorted(p for p in tmp.rglob("*") if p.is_file() and p.name not in ("checksums.sha256", "manifest.json"))
+        log.debug("Export phases (s): %s", timings)
+        _io.write_json(tmp / "manifest.json", manifest)  # before the checksums, which list it too
+        files = sorted(p for p in tmp.rglob("*") if p.is_file() and p.relative_to(tmp).as_posix() != "checksums.sha256")
         rels = [p.relative_to(tmp).as_posix() for p in files]
         _io.write_text(tmp / "checksums.sha256",
                        "".join(f"{digests.get(r) or _sha256(tmp / r)}  {r}\n" for r in rels))
         lap("checksums")
-        log.debug("Export phases (s): %s", timings)
-        _io.write_json(tmp / "manifest.json", manifest)
+        _io.publish_tree(tmp)  # 0644 files, 0755 folders (the temporary folder included), whatever the umask
 
         if out_dir.exists():
             old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
@@ -1017,14 +1054,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="random 70/10/20 by route, or unseen: whole areas held out (default: [export] split)")
     parser.add_argument("--memory-steps", action="store_true", help="also write one memory image per step")
     parser.add_argument("--no-images", action="store_true", help="do not copy panorama images")
+    parser.add_argument("--url", default=None,
+                        help="the release's web page, an absolute http(s) URL, for croissant.json and the dataset card "
+                             "(default: [release] url)")
 
 
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from .config import dataclass_from_section, load_region
+    from .config import check_url, dataclass_from_section, load_region, release_config
 
     region = load_region(args.region)
+    url = check_url(args.url, where="--url") if args.url is not None else (release_config(region).url or None)
     cfg = dataclass_from_section(ExportConfig, region.section("export"), where=f"{region._where()} [export]")
     overrides = {}
     if args.split:
@@ -1042,7 +1083,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or region.out_dir / "release" / version
     res = export_release(region.out_dir, out, region=region.name, version=version,
                          allow_unreviewed=args.allow_unreviewed, config=cfg,
-                         copy_images=False if args.no_images else None)
+                         copy_images=False if args.no_images else None, url=url)
     left = sum(res["left_out"].values())
     why = "; ".join(f"{k}: {v:,}" for k, v in sorted(res["left_out"].items()))
     log.info(

@@ -266,7 +266,8 @@ def _largest_scc(n: int, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, int]
 
 
 def write_graph(g: CityGraph, ext: OSMExtract, out_dir: str | Path, *, region: str | None = None) -> None:
-    """Write nodes, edges, features, stats and the map PNG into ``out_dir``."""
+    """Write nodes, edges, ``graph.graphml``, features, stats and the map PNG into ``out_dir``."""
+    from ._graphml import write_graphml
     from .osm import buildings_frame, points_frame
 
     out = Path(out_dir)
@@ -281,6 +282,8 @@ def write_graph(g: CityGraph, ext: OSMExtract, out_dir: str | Path, *, region: s
     g.stats = stats
     write_parquet(out / "nodes.parquet", g.nodes)
     write_parquet(out / "edges.parquet", g.edges)
+    # The same graph for osmnx / networkx (``osmnx.load_graphml``); see pipeline/_graphml.py.
+    write_graphml(out / "graph.graphml", g.nodes, g.edges, name=region)
     plot_graph(g, out / "map.png", buildings=bld, pois=pois)
     # stats.json last: its presence means the graph is complete (the Make target).
     write_json(out / "stats.json", stats)

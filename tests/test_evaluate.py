@@ -224,8 +224,15 @@ RECS = {"a": SimpleNamespace(id="a", nodes=(0, 1, 2, 3), start_heading=0.0, leve
         ([{"instr_id": "a", "trajectory": [1, 2]}], "entry 1 ('a'): the trajectory starts at node 1, not at the start node 0"),
         ([{"instr_id": "a", "trajectory": [0, 1, 3]}], "entry 1 ('a'): move 2 from node 1 to node 3 is not an edge"),
         ([{"instr_id": "a", "trajectory": [0, 7]}], "entry 1 ('a'): node 7 is not in the graph (0..5)"),
-        ([{"instr_id": "a", "trajectory": []}], "entry 1 ('a'): 'trajectory' must be a non-empty list of node ids"),
-        ([{"instr_id": "a", "trajectory": [0, "x"]}], "entry 1 ('a'): 'trajectory' must be a non-empty list of node ids"),
+        ([{"instr_id": "a", "trajectory": []}],
+         "entry 1 ('a'): 'trajectory' must be a non-empty list of node ids or panorama ids"),
+        ([{"instr_id": "a", "trajectory": {"0": 1}}],
+         "entry 1 ('a'): 'trajectory' must be a non-empty list of node ids or panorama ids"),
+        ([{"instr_id": "a", "trajectory": [0, "x"]}],
+         "entry 1 ('a'): trajectory item 2, 'x', is neither a node id nor a panorama id of this release (use "
+         "routes/*.jsonl 'nodes' or touchdown/*.json 'route_panoids')"),
+        ([{"instr_id": "a", "trajectory": [0, 1.5]}],
+         "entry 1 ('a'): trajectory item 2, 1.5, is not a node id (int) or a panorama id (string)"),
         ([{"instr_id": "a"}], "entry 1 ('a') needs a 'trajectory' (node ids) or 'actions'"),
         ([{"instr_id": "a", "actions": [0, 9]}], "entry 1 ('a'): 'actions' must be a list of actions 0..8"),
         ([{"trajectory": [0]}], "entry 1 has no 'instr_id'"),
@@ -256,6 +263,25 @@ def test_good_predictions_in_every_accepted_form(line):
     pairs, skipped = evaluate.validate_predictions(entries, RECS, line, source="'p.json'", skip=frozenset({"c"}),
                                                    mode="absolute")
     assert [(r.id, t) for r, t in pairs] == [("a", [0, 1, 1, 2, 3]), ("b", [3, 2])] and skipped == 1
+
+
+def test_trajectories_of_panorama_ids_or_node_id_strings_are_accepted(line):
+    panoids = {"pano-zero": 0, "render-1-h000": 1, "node-2": 2, "7": 3}  # a pano id made of digits wins over the node
+    entries = [{"instr_id": "a", "trajectory": ["pano-zero", "render-1-h000", "node-2", "7"]},
+               {"instr_id": "b", "trajectory": [["3", 90, 0], "2"]}]
+    pairs, _ = evaluate.validate_predictions(entries, RECS, line, source="'p.json'", panoids=panoids)
+    assert [(r.id, t) for r, t in pairs] == [("a", [0, 1, 2, 3]), ("b", [3, 2])]
+    with pytest.raises(InputFileError, match=r"trajectory item 3, 'render-9-h000', is neither a node id nor a panorama"):
+        evaluate.validate_predictions([{"instr_id": "a", "trajectory": ["pano-zero", 1, "render-9-h000", "zz"]}],
+                                      RECS, line, source="'p.json'", panoids=panoids)
+
+
+def test_path_length_is_the_length_walked_and_spl_keeps_its_formula(line):
+    # Stopping 50 m short of the goal (y 100 of 150) is within 100 m: a success. p = 100 m walked, l = 150 m.
+    m = evaluate.score_episode(line, [0, 1, 2, 3], [0, 1, 2])
+    assert m["path_length_m"] == 100.0 and m["shortest_m"] == 150.0  # not overstated as l
+    assert m["success"] == 1.0 and m["spl"] == 1.0  # S * l / max(p, l) = 150 / 150
+    assert evaluate.score_episode(line, [0, 1, 2, 3], [0])["path_length_m"] == 0.0
 
 
 @pytest.mark.parametrize(
@@ -335,14 +361,85 @@ def test_cli_scores_gold_predictions_perfectly_and_writes_json_and_the_figure(re
 
 def test_cli_one_level_skips_the_others_and_counts_missing(rel, tmp_path, capsys):
     recs = rel.records("test", 4) + rel.records("test", 2)[:1]
+    n2 = len(rel.records("test", 2))
     _io.write_jsonl(tmp_path / "p.jsonl", [{"id": r.id, "actions": list(r.actions)} for r in recs])
     out = tmp_path / "m.json"
     assert _cli("--release", rel.root, "--predictions", tmp_path / "p.jsonl", "--level", "2", "--mode", "absolute",
-                "--out", out, "--plots", tmp_path / "fig") == 0
+                "--out", out, "--plots", tmp_path / "fig", "--only-submitted") == 0
     m = json.loads(out.read_text())
     assert list(m["levels"]) == ["2"] and m["skipped_other_levels"] == len(rel.records("test", 4))
-    assert m["levels"]["2"]["episodes"] == 1 and m["levels"]["2"]["missing"] == len(rel.records("test", 2)) - 1
+    assert m["levels"]["2"]["episodes"] == 1 and m["levels"]["2"]["missing"] == n2 - 1
     assert m["levels"]["2"]["spl"] == 1.0 and (tmp_path / "fig" / "evaluate.png").is_file()
+    assert "only submitted episodes are scored (--only-submitted)" in capsys.readouterr().out
+    # By default the level's other records are failures.
+    assert _cli("--release", rel.root, "--predictions", tmp_path / "p.jsonl", "--level", "2", "--mode", "absolute",
+                "--out", out) == 0
+    m = json.loads(out.read_text())
+    row = m["levels"]["2"]
+    assert (row["episodes"], row["submitted"], row["missing"]) == (n2, 1, n2 - 1)
+    assert row["spl"] == pytest.approx(1 / n2) and row["success"] == pytest.approx(1 / n2)
+
+
+def test_missing_episodes_are_failures_unless_only_submitted(rel, tmp_path, capsys):
+    recs = [r for k in (1, 2, 3, 4) for r in rel.records("test", k)]
+    half = recs[: len(recs) // 2]
+    (tmp_path / "p.json").write_text(json.dumps([{"instr_id": r.id, "trajectory": list(r.nodes)} for r in half]))
+    out = tmp_path / "m.json"
+    assert _cli("--release", rel.root, "--predictions", tmp_path / "p.json", "--out", out) == 0
+    printed = capsys.readouterr().out
+    assert f"missing: {len(recs) - len(half):,} episodes without a prediction are scored as failures" in printed
+    m = json.loads(out.read_text())
+    allrow = m["levels"]["all"]
+    assert (allrow["episodes"], allrow["submitted"], allrow["missing"]) == (len(recs), len(half), len(recs) - len(half))
+    assert allrow["spl"] == pytest.approx(len(half) / len(recs)) and allrow["success"] == allrow["spl"]
+    g = env.Graph.read(rel.root)
+    left = {r.id: r for r in recs[len(half):]}
+    for e in m["per_episode"]:
+        if e["id"] in left:
+            r = left[e["id"]]
+            assert not e["submitted"] and not e["success"] and e["metrics"]["spl"] == 0.0
+            assert e["metrics"]["ne_m"] == pytest.approx(float(g.dist_m(r.nodes[0], r.nodes[-1])))
+            assert e["metrics"]["steps"] == 0 and e["metrics"]["ndtw"] == 0.0
+    assert m["missing"]["scored_as"] == "failure" and m["missing"]["count"] == len(left)
+    assert _cli("--release", rel.root, "--predictions", tmp_path / "p.json", "--out", out, "--only-submitted") == 0
+    assert "only submitted episodes are scored" in capsys.readouterr().out
+    m = json.loads(out.read_text())
+    assert m["levels"]["all"]["spl"] == 1.0 and m["levels"]["all"]["episodes"] == len(half)
+    assert m["missing"] == {"count": len(left), "scored_as": None, "rule": "left out (--only-submitted)"}
+
+
+def test_out_json_holds_every_episode(rel, tmp_path):
+    recs = [r for k in (1, 2, 3, 4) for r in rel.records("test", k)]
+    (tmp_path / "p.json").write_text(json.dumps([{"instr_id": r.id, "trajectory": list(r.nodes)} for r in recs]))
+    out = tmp_path / "m.json"
+    assert _cli("--release", rel.root, "--predictions", tmp_path / "p.json", "--out", out) == 0
+    rows = json.loads(out.read_text())["per_episode"]
+    assert [(e["id"], e["level"]) for e in rows] == [(r.id, r.level) for r in recs]
+    for e in rows:
+        assert set(e) == {"id", "level", "submitted", "success", "metrics"} and set(e["metrics"]) == set(evaluate.METRICS)
+        assert e["submitted"] and e["success"] and e["metrics"]["spl"] == 1.0
+
+
+def test_touchdown_trajectories_of_pano_ids_score_like_node_ids(rel, tmp_path, capsys):
+    td = _io.read_jsonl(rel.root / "touchdown" / "test.jsonl")
+    (tmp_path / "td.json").write_text(json.dumps([{"instr_id": t["route_id"], "trajectory": t["route_panoids"]}
+                                                  for t in td]))
+    out = tmp_path / "m.json"
+    assert _cli("--release", rel.root, "--predictions", tmp_path / "td.json", "--level", "4", "--out", out) == 0
+    row = json.loads(out.read_text())["levels"]["4"]
+    assert row["episodes"] == len(td) and row["missing"] == 0 and row["spl"] == 1.0
+    # Node ids written as strings, too; an unknown id is named.
+    recs = rel.records("test", 4)
+    (tmp_path / "s.json").write_text(json.dumps([{"instr_id": r.id, "trajectory": [str(n) for n in r.nodes]}
+                                                 for r in recs]))
+    assert _cli("--release", rel.root, "--predictions", tmp_path / "s.json", "--level", "4", "--out", out) == 0
+    assert json.loads(out.read_text())["levels"]["4"]["spl"] == 1.0
+    bad = [{"instr_id": td[0]["route_id"], "trajectory": [td[0]["route_panoids"][0], "no-such-pano"]}]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    assert _cli("--release", rel.root, "--predictions", tmp_path / "bad.json", "--level", "4") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: '{tmp_path / 'bad.json'}' has 1 problem: entry 1 ({td[0]['route_id']!r}): "
+                          "trajectory item 2, 'no-such-pano', is neither a node id nor a panorama id") and "\n" not in err
 
 
 def test_cli_random_baseline_prints_the_paper_beside_it(rel, tmp_path, capsys):
@@ -371,3 +468,43 @@ def test_cli_bad_predictions_exit_2_with_one_line(rel, tmp_path, capsys):
 
 def test_the_old_stage_name_still_works(rel, tmp_path):
     assert main(["-q", "eval", "--release", str(rel.root), "--baseline", "oracle", "--level", "4"]) == 0
+
+
+# ---------------------------------------------------------------- the docs
+
+
+def _json_blocks(text: str) -> list[str]:
+    return [b.split("```", 1)[0] for b in text.split("```json")[1:]]
+
+
+def test_the_docs_examples_have_the_shapes_a_release_writes(rel, tmp_path):
+    import re
+
+    from annotation_ui.importer import new_id
+
+    from pipeline._touchdown import panoid_nodes
+
+    doc = (ROOT / "docs" / "EVALUATION.md").read_text(encoding="utf-8")
+    preds, row = (json.loads(b) for b in _json_blocks(doc.split("## Predictions", 1)[1])[:2])
+    # Full-route ids: the app writes description_id = "desc-" + the assignment id, made by importer.new_id("a").
+    assert 'f"desc-{sub.assignment_id}"' in (ROOT / "annotation_ui" / "export.py").read_text(encoding="utf-8")
+    app_id = re.sub(r"[0-9a-f]", "h", "desc-" + new_id("a"))
+    for e in preds:
+        assert set(e) == {"instr_id", "trajectory"}
+        full, _, sub = e["instr_id"].partition("/")
+        assert re.sub(r"[0-9a-f]", "h", full) == app_id
+        if sub:  # a sub-route id: the same suffix the release gives its first test route's sub-routes
+            k, j = map(int, re.fullmatch(r"L(\d)-(\d)", sub).groups())
+            first = rel.records("test")[0]
+            assert any(r.id == f"{first.id}/L{k}-{j}" and r.first_segment == j for r in rel.records("test", k))
+    # Panorama ids in trajectories: the shapes the release's panoids and pano ids have.
+    shapes = {re.sub(r"\d+", "N", p) for p in panoid_nodes(rel.root)}
+    named = [x for e in preds for x in e["trajectory"] if isinstance(x, str)]
+    assert named and all(re.sub(r"\d+", "N", x) in shapes for x in named)
+    # The per-episode row: the fields --out writes.
+    recs = rel.records("test", 2)[:1]
+    (tmp_path / "p.json").write_text(json.dumps([{"instr_id": r.id, "trajectory": list(r.nodes)} for r in recs]))
+    report = evaluate.evaluate_release(rel, predictions=tmp_path / "p.json", levels=("2",), sweeps=False)
+    written = report["per_episode"][0]
+    assert set(row) == set(written) and set(row["metrics"]) == set(written["metrics"])
+    assert {k for k, v in row["metrics"].items() if isinstance(v, bool)} == {"truncated"}

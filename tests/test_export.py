@@ -46,7 +46,9 @@ def release(tmp_path_factory):
 
 
 REQUIRED = ["schema.json", "routes/train.jsonl", "routes/val.jsonl", "routes/test.jsonl", "touchdown/train.jsonl",
-            "touchdown/dev.jsonl", "touchdown/test.jsonl", "graph/nodes.txt", "graph/links.txt", "graph/nodes.parquet",
+            "touchdown/dev.jsonl", "touchdown/test.jsonl", "touchdown/train.json", "touchdown/dev.json",
+            "touchdown/test.json", "graph/nodes.txt", "graph/links.txt", "graph/nodes_precise.csv",
+            "graph/links_precise.csv", "graph/nodes.parquet",
             "graph/edges.parquet", "graph/pois.parquet", "graph/buildings.parquet", "stats.json", "STATS.md", "croissant.json", "checksums.sha256",
             "DATASHEET.md", "manifest.json", "figures/length_landmark.png", "figures/length_directional.png",
             "figures/length_navigational.png", "parquet/train.parquet", "levels/1/train.jsonl", "levels/all.json",
@@ -119,13 +121,17 @@ def test_export_is_deterministic_apart_from_the_manifest_timestamp(release, tmp_
     a = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
     b = sorted(p.relative_to(again).as_posix() for p in again.rglob("*") if p.is_file())
     assert a == b
+    assert "map.gpkg" in a  # a GeoPackage stamps its layers with the time unless told not to (pipeline/_gis.py)
     differ = [p for p in a if (out / p).read_bytes() != (again / p).read_bytes()]
-    assert differ == ["manifest.json"]
+    # checksums.sha256 lists manifest.json, so it differs too, in the manifest's line only.
+    assert differ == ["checksums.sha256", "manifest.json"]
+    c1, c2 = ((d / "checksums.sha256").read_text().splitlines() for d in (out, again))
+    assert [x.split("  ", 1)[1] for x, y in zip(c1, c2, strict=True) if x != y] == ["manifest.json"]
     m1, m2 = (json.loads((d / "manifest.json").read_text()) for d in (out, again))
     assert {k for k in m1 if m1[k] != m2[k]} == {"created_at"}
 
 
-def test_checksums_cover_every_file_but_the_manifest(release):
+def test_checksums_cover_every_file_but_themselves(release):
     out, _, _ = release
     lines = (out / "checksums.sha256").read_text().splitlines()
     listed = {}
@@ -133,16 +139,22 @@ def test_checksums_cover_every_file_but_the_manifest(release):
         digest, rel = line.split("  ", 1)
         listed[rel] = digest
     files = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
-    assert set(listed) == files - {"checksums.sha256", "manifest.json"}
+    assert set(listed) == files - {"checksums.sha256"}
+    assert {"manifest.json", "map.gpkg", "graph/trees.parquet"} <= set(listed)
     for rel, digest in listed.items():
         assert hashlib.sha256((out / rel).read_bytes()).hexdigest() == digest
+    # Not circular: the manifest (listed here) holds no hash of checksums.sha256 and names no checksum file.
+    manifest = (out / "manifest.json").read_text()
+    assert hashlib.sha256((out / "checksums.sha256").read_bytes()).hexdigest() not in manifest
+    assert "checksums.sha256" not in manifest
 
 
 def test_touchdown_files_match_the_touchdown_graph(release):
     out, _, _ = release
-    nodes = pd.read_csv(out / "graph" / "nodes.txt")
-    links = pd.read_csv(out / "graph" / "links.txt")
-    assert list(nodes.columns) == ["panoid", "yaw", "lat", "lng"] and list(links.columns) == ["start", "heading", "end"]
+    # Touchdown's format: no header row, integer yaw and heading (tests/test_touchdown_compat.py reads them as it does).
+    nodes = pd.read_csv(out / "graph" / "nodes.txt", header=None, names=["panoid", "yaw", "lat", "lng"])
+    links = pd.read_csv(out / "graph" / "links.txt", header=None, names=["start", "heading", "end"])
+    assert nodes["yaw"].dtype.kind == "i" and links["heading"].dtype.kind == "i" and nodes["panoid"].iloc[0] != "panoid"
     ids = set(nodes["panoid"])
     edges = set(zip(links["start"], links["end"]))
     for split in ("train", "dev", "test"):
@@ -343,3 +355,146 @@ def test_memory_images_from_the_pool_equal_the_serial_ones(release, tmp_path):
     nb = export.write_memory_images(b, tmp_path / "pool", steps=False, workers=2, digests=db, pool_min_routes=0)
     assert na == nb == 4 * len(recs) and da == db
     assert [r["memory"] for r in a] == [r["memory"] for r in b] == [r["memory"] for r in recs]
+
+
+# --------------------------------------------------------------------------- Hugging Face, Croissant, osmnx
+
+
+def _card_front_matter(out):
+    import yaml
+
+    text = (out / "README.md").read_text()
+    assert text.startswith("---\n")
+    head, body = text[4:].split("\n---\n", 1)
+    return yaml.safe_load(head), body
+
+
+def test_release_loads_with_hugging_face_datasets_by_config(release, tmp_path):
+    import datasets
+
+    out, summary, _ = release
+    meta, body = _card_front_matter(out)
+    assert meta["license"] == "odbl"  # OSM-derived data and rendered imagery: ODbL 1.0 (the datasheet's licence)
+    assert [c["config_name"] for c in meta["configs"]] == ["default", "levels", "touchdown"]
+    assert "## Motivation" in body and "## Distribution and licences" in body  # the datasheet is the card body
+    cache = str(tmp_path / "hf")
+    routes = datasets.load_dataset(str(out), cache_dir=cache)
+    assert {s: routes[s].num_rows for s in routes} == summary["splits"]
+    first = _io.read_jsonl(out / "routes" / "train.jsonl")[0]
+    row = routes["train"][0]
+    assert (row["id"], row["text"], row["nodes"], row["actions"]) == (
+        first["id"], first["instruction"]["text"], first["nodes"], first["actions"])
+    levels = datasets.load_dataset(str(out), "levels", cache_dir=cache)
+    for s in ("train", "val", "test"):
+        recs = [r for k in (1, 2, 3) for r in _io.read_jsonl(out / "levels" / str(k) / f"{s}.jsonl")]
+        assert levels[s].num_rows == len(recs) > 0
+        assert levels[s]["id"] == [r["id"] for r in recs] and levels[s]["level"] == [r["level"] for r in recs]
+    sub = _io.read_jsonl(out / "levels" / "2" / "train.jsonl")[0]
+    row = next(r for r in levels["train"] if r["id"] == sub["id"])
+    assert (row["parent_id"], row["nodes"], row["text"], row["lat"]) == (
+        sub["parent_id"], sub["nodes"], sub["instruction"]["text"], [c[0] for c in sub["coordinates"]])
+    touchdown = datasets.load_dataset(str(out), "touchdown", cache_dir=cache)
+    td_file = {s: next(p for p in (out / "touchdown" / f"{s}.jsonl", out / "touchdown" / f"{s}.json") if p.exists())
+               for s in ("train", "dev", "test")}
+    for s, p in td_file.items():
+        recs = _io.read_jsonl(p)
+        assert touchdown[s].num_rows == len(recs)
+        assert touchdown[s].to_list() == recs
+
+
+def test_dataset_card_licence_follows_the_imagery():
+    from pipeline import _hfcard
+
+    assert export.release_licenses(["render", "google"]) == [export.ODBL]
+    both = export.release_licenses(["mapillary", "render"])
+    assert both == [export.ODBL, export.CC_BY_SA]
+    assert [_hfcard.HF_LICENSE[u] for u in both] == ["odbl", "cc-by-sa-4.0"]
+
+
+def _rows(path: Path, encoding: str) -> int:
+    import pyarrow.parquet as pq
+
+    if encoding == "application/x-parquet":
+        return pq.ParquetFile(path).metadata.num_rows
+    if encoding == "text/csv":
+        return len(pd.read_csv(path))
+    return len(_io.read_jsonl(path))
+
+
+def test_croissant_1_1_describes_every_data_file_and_every_record_set_reads(release):
+    import warnings
+
+    import mlcroissant as mlc
+
+    out, summary, _ = release
+    cr = json.loads((out / "croissant.json").read_text())
+    assert cr["conformsTo"] == "http://mlcommons.org/croissant/1.1"
+    files = {d["@id"]: d for d in cr["distribution"]}
+    urls = {d["contentUrl"] for d in files.values()}
+    data = {p.relative_to(out).as_posix() for pattern in ("parquet/**/*.parquet", "routes/*.jsonl", "levels/*/*.jsonl",
+                                                          "touchdown/*.json*", "graph/*.parquet", "graph/*.csv",
+                                                          "panos/*.parquet") for p in out.glob(pattern)}
+    assert data and data <= urls, sorted(data - urls)
+    for d in files.values():
+        assert d["sha256"] == hashlib.sha256((out / d["contentUrl"]).read_bytes()).hexdigest()
+    used = {f["source"]["fileObject"]["@id"] for rs in cr["recordSet"] for f in rs["field"]}
+    assert used == set(files)  # no FileObject without a RecordSet reading it
+    assert sum(len(rs["field"]) for rs in cr["recordSet"] if rs["@id"] == "routes-train") > 10
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        ds = mlc.Dataset(jsonld=str(out / "croissant.json"))
+        assert not ds.metadata.issues.errors and not ds.metadata.issues.warnings
+        counts = {}
+        for rs in cr["recordSet"]:
+            src = {f["source"]["fileObject"]["@id"] for f in rs["field"]}
+            assert len(src) == 1
+            fo = files[src.pop()]
+            recs = list(ds.records(rs["@id"]))
+            assert len(recs) == _rows(out / fo["contentUrl"], fo["encodingFormat"]), rs["@id"]
+            counts[rs["@id"]] = len(recs)
+        route = next(iter(ds.records("routes-train")))
+    assert {s: counts[s] for s in ("train", "val", "test")} == summary["splits"]
+    assert sum(counts[f"levels-{k}-{s}"] for k in (1, 2, 3) for s in ("train", "val", "test")) == 90
+    assert counts["graph-nodes"] == len(pd.read_parquet(out / "graph" / "nodes.parquet"))
+    first = _io.read_jsonl(out / "routes" / "train.jsonl")[0]
+    assert route["routes-train/instruction_text"].decode() == first["instruction"]["text"]
+    assert route["routes-train/coordinates"] == first["coordinates"]
+
+
+def test_release_graph_loads_with_osmnx(release, tmp_path):
+    import networkx as nx
+    import osmnx as ox
+
+    out, _, _ = release
+    nodes = pd.read_parquet(out / "graph" / "nodes.parquet")
+    edges = pd.read_parquet(out / "graph" / "edges.parquet")
+    G = ox.load_graphml(out / "graph" / "graph.graphml")
+    ox.convert.validate_graph(G, strict=True)
+    assert len(G) == len(nodes) and G.number_of_edges() == len(edges) and G.graph["name"] == "synth"
+    assert {i: (d["y"], d["x"]) for i, d in G.nodes(data=True)} == {
+        int(r.node_id): (r.lat, r.lon) for r in nodes.itertuples()}
+    assert {(u, v): (d["length"], d["bearing"]) for u, v, d in G.edges(data=True)} == {
+        (int(r.u), int(r.v)): (r.length_m, r.bearing_deg) for r in edges.itertuples()}
+    stats = ox.stats.basic_stats(G)
+    assert (stats["n"], stats["m"]) == (len(nodes), len(edges))
+    assert nx.read_graphml(out / "graph" / "graph.graphml").number_of_edges() == len(edges)
+
+
+def test_release_url_comes_from_the_flag_or_the_region_config(tmp_path, monkeypatch, capsys):
+    from pipeline.__main__ import main
+
+    monkeypatch.setattr(config, "DATA_DIR", tmp_path)
+    monkeypatch.setattr(config, "REGIONS_DIR", tmp_path / "regions")
+    _synth().write_region_config(tmp_path / "regions", "u", '[release]\nurl = "https://example.org/talk2nav/u"\n')
+    make_region(tmp_path / "u", n_routes=3, write_images=False)
+    assert main(["-q", "export", "--region", "u", "--no-images", "--url", "example.org/x"]) == 2
+    assert "--url must be an absolute http(s) URL" in capsys.readouterr().err
+    assert main(["-q", "export", "--region", "u", "--no-images"]) == 0
+    out = tmp_path / "u" / "release" / "v1"
+    assert json.loads((out / "croissant.json").read_text())["url"] == "https://example.org/talk2nav/u"
+    assert "<https://example.org/talk2nav/u>" in (out / "README.md").read_text()
+    _synth().write_region_config(tmp_path / "regions", "u", '[release]\nurl = "ftp://example.org/u"\n')
+    assert main(["-q", "export", "--region", "u", "--no-images", "--version", "v2"]) == 2
+    err = capsys.readouterr().err
+    assert "[release] url must be an absolute http(s) URL" in err and "u.toml" in err
+    assert not (tmp_path / "u" / "release" / "v2").exists()

@@ -180,3 +180,53 @@ def test_san_francisco_recorded_response(tmp_path):
     assert g.stats["nodes"] > 10_000
     _assert_strongly_connected(g)
     assert "Built graph of" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_helsinki_graph_loads_with_osmnx(helsinki_graph_dir, artifacts_dir):
+    """graph.graphml is what osmnx.load_graphml expects: a MultiDiGraph osmnx's stats, bearings and plots take."""
+    import warnings
+
+    import networkx as nx
+    import osmnx as ox
+
+    path = helsinki_graph_dir / "graph.graphml"
+    assert path.is_file() and not list(helsinki_graph_dir.glob(".graph.graphml.*"))  # written atomically
+    nodes = pd.read_parquet(helsinki_graph_dir / "nodes.parquet")
+    edges = pd.read_parquet(helsinki_graph_dir / "edges.parquet")
+    G = ox.load_graphml(path)
+    assert isinstance(G, nx.MultiDiGraph) and G.graph["crs"] == "epsg:4326" and G.graph["simplified"] is False
+    ox.convert.validate_graph(G, strict=True)
+    assert len(G) == len(nodes) and G.number_of_edges() == len(edges)
+    assert sorted(G.nodes) == nodes["node_id"].tolist()
+    assert [G.nodes[i]["x"] for i in nodes["node_id"]] == nodes["lon"].tolist()
+    assert [G.nodes[i]["y"] for i in nodes["node_id"]] == nodes["lat"].tolist()
+    assert [G.nodes[i]["street_count"] for i in nodes["node_id"]] == nodes["degree"].tolist()
+    got = [(u, v, k, d["length"], d["bearing"], d["osmid"]) for u, v, k, d in G.edges(keys=True, data=True)]
+    assert sorted(got) == sorted(zip(edges["u"], edges["v"], [0] * len(edges), edges["length_m"], edges["bearing_deg"],
+                                     edges["way_id"]))
+    # The bundled region is a pedestrian graph (ignore_oneway): every street goes both ways.
+    assert not any(d["oneway"] for _, _, d in G.edges(data=True))
+    named = edges[edges["name"] != ""].iloc[0]
+    assert G.edges[int(named["u"]), int(named["v"]), 0]["name"] == named["name"]
+    # osmnx reproduces our bearings and lengths, and its statistics see the same graph.
+    ours = nx.get_edge_attributes(G, "bearing")
+    ox.bearing.add_edge_bearings(G)
+    theirs = nx.get_edge_attributes(G, "bearing")
+    assert max(abs((ours[e] - theirs[e] + 180) % 360 - 180) for e in ours) < 1e-6
+    lat, lon = nodes["lat"].to_numpy(), nodes["lon"].to_numpy()
+    gc = ox.distance.great_circle(lat[edges["u"]], lon[edges["u"]], lat[edges["v"]], lon[edges["v"]])
+    assert np.allclose(gc, edges["length_m"], rtol=1e-6)
+    stats = ox.stats.basic_stats(G)
+    assert stats["n"] == len(nodes) and stats["m"] == len(edges)
+    assert stats["edge_length_total"] == pytest.approx(edges["length_m"].sum())
+    import matplotlib
+
+    matplotlib.use("Agg")
+    png = artifacts_dir / "osmnx_helsinki.png"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        ox.plot_graph(G, show=False, close=True, save=True, filepath=str(png), node_size=0, dpi=80)
+    assert png.stat().st_size > 10_000
+    # Plain networkx reads it too (values stay strings there, as osmnx writes them).
+    H = nx.read_graphml(path)
+    assert H.number_of_nodes() == len(nodes) and H.number_of_edges() == len(edges)
