@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import email.utils
 import gzip
 import json
 import math
-import time
+import types
 
 import pytest
 import requests
@@ -172,12 +173,24 @@ def test_429_honours_retry_after_seconds(tmp_path):
     assert {(e["type"], e["id"]) for e in out["elements"]} == {("node", 1), ("node", 2), ("way", 10)}
 
 
-def test_429_honours_retry_after_http_date(tmp_path):
+def test_429_honours_retry_after_http_date(tmp_path, monkeypatch):
+    from pipeline import _retry
+
+    now = dt.datetime(2026, 3, 1, 12, 0, 0, tzinfo=dt.timezone.utc)
+
+    class Frozen(dt.datetime):
+        """The retry helper's clock, stopped at ``now``: the wait is exact however slow this machine is."""
+
+        @classmethod
+        def now(cls, tz=None):
+            return now.astimezone(tz) if tz else now.replace(tzinfo=None)
+
+    monkeypatch.setattr(_retry, "dt", types.SimpleNamespace(datetime=Frozen, timezone=dt.timezone))
     sleeps = Sleeps()
-    when = email.utils.formatdate(time.time() + 60, usegmt=True)
+    when = email.utils.format_datetime(now + dt.timedelta(seconds=60), usegmt=True)
     with srv.OverpassStub([srv.status(429, headers={"Retry-After": when}), srv.ok(tiny_doc())]) as s:
         fetch(s, tmp_path, sleep=sleeps)
-    assert len(sleeps) == 1 and 58 <= sleeps[0] <= 61 + overpass.BACKOFF_BASE_S * 1.5
+    assert sleeps == [60.0]  # the date's 60 s, not the 1-3 s backoff of a first retry
 
 
 @pytest.mark.parametrize("code", [502, 503, 504])

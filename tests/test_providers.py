@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -71,12 +70,39 @@ def static_params(srv):
 # --------------------------------------------------------------------------- HTTP layer
 
 
-def test_429_retry_after_is_honoured(server, tmp_path):
+class FakeClock:
+    """Stands in for the ``time`` module of the HTTP layer: ``sleep`` is recorded and moves ``monotonic`` on.
+
+    Like a real clock it ticks in whole nanoseconds, so a sleep is never shorter than one tick.
+    """
+
+    def __init__(self):
+        self.ns = 0
+        self.sleeps: list[float] = []
+
+    def monotonic(self) -> float:
+        return self.ns / 1e9
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.ns += max(1, round(seconds * 1e9))
+
+
+@pytest.fixture
+def clock(monkeypatch):
+    from pipeline.panoramas import _http
+
+    fake = FakeClock()
+    monkeypatch.setattr(_http, "time", fake)
+    return fake
+
+
+def test_429_retry_after_is_honoured(server, tmp_path, clock):
     server.inject(r"^/maps/api/streetview$", "429", times=1, retry_after=1)
     c = client()
-    t0 = time.monotonic()
     data = c.get_image(static_url(server), params=static_params(server), cache=RawCache(tmp_path), cache_key="k")
-    assert time.monotonic() - t0 >= 0.95
+    # One wait, of the server's Retry-After (1 s), not the client's own backoff (at most 0.01 s here).
+    assert clock.sleeps == [1.0]
     assert Image.open(__import__("io").BytesIO(data)).size == (64, 64)
     assert server.count(r"^/maps/api/streetview$") == 2
     c.close()
@@ -111,12 +137,14 @@ def test_persistent_bad_downloads_fail_with_a_reason_and_leave_nothing(server, t
     c.close()
 
 
-def test_rate_limiter_spaces_requests():
+def test_rate_limiter_spaces_requests(clock):
     rl = RateLimiter(20.0, burst=1)
-    t0 = time.monotonic()
-    for _ in range(11):
-        rl.acquire()
-    assert 0.45 <= time.monotonic() - t0 < 1.5
+    waits = [rl.acquire() for _ in range(11)]
+    # The first token is there; each later one is 1/20 s away.
+    assert waits[0] == 0.0 and waits[1:] == pytest.approx([0.05] * 10, abs=1e-6)
+    assert clock.monotonic() == pytest.approx(0.5, abs=1e-6)
+    burst = RateLimiter(20.0, burst=3)
+    assert [burst.acquire() for _ in range(4)] == pytest.approx([0.0, 0.0, 0.0, 0.05], abs=1e-6)  # 3 free, then 1/20 s
     assert RateLimiter(-1).acquire() == 0.0
 
 

@@ -18,14 +18,25 @@ from ranking.train import TrainConfig, fit_from_files
 ARTIFACTS = Path(__file__).parent / "artifacts"
 # The paper's five-block CNN at reduced width and input size, so the test is fast on two cores.
 SMALL = RankerConfig(input_size=32, channels=(16, 32, 64, 64, 32))
+#: The claim: the ranker learns a crowd that flips 10% of its answers to this held-out pairwise accuracy.
+BAR = 0.80
+N_PAIRS = 4000
+# A crowd that says "tie" (as a person says "about the same") when two images' salience is
+# within 0.06 of each other, and flips 10% of the answers it does give. Ties are neither trained
+# on nor scored. With the default near-tie margin and 800 pairs (160 held out, one judgement =
+# 0.006) the figure was 0.7987-0.8113 depending on the CPU's float32 kernels (issue 14).
+NOISY_CROWD = CrowdConfig(noise=0.1, tie_margin=0.06, tie_rate=1.0, seed=0)
+# Half of 4,000 pairs held out: the figure is a mean over ~1,650 decided judgements, so another
+# CPU's kernels (another training trajectory) move it by thousandths, not by the margin.
+ACCURACY_TRAIN = TrainConfig(epochs=4, val_fraction=0.5, threads=1, seed=0)
 
 
 @pytest.fixture(scope="module")
 def crowd(tmp_path_factory):
     root = tmp_path_factory.mktemp("train")
     panos = make_synthetic_panos(root / "epsilon" / "panos", n_routes=6, nodes_per_route=30, size=48, seed=11)
-    tasks, _ = sample_pairs([panos], cfg=PairsConfig(n=800, seed=0))
-    judgements = simulate_judgements(tasks, {"epsilon": panos}, CrowdConfig(noise=0.1, seed=0))
+    tasks, _ = sample_pairs([panos], cfg=PairsConfig(n=N_PAIRS, seed=0))
+    judgements = simulate_judgements(tasks, {"epsilon": panos}, NOISY_CROWD)
     path = root / "judgements.jsonl"
     write_jsonl(path, judgements)
     return panos, path, judgements
@@ -38,16 +49,21 @@ def _drop_timing(m):
 def test_learns_the_simulated_crowd_at_ten_percent_noise(crowd, tmp_path):
     panos, path, judgements = crowd
     out = tmp_path / "ranker"
-    m = fit_from_files(path, [panos], out, model_cfg=SMALL,
-                       cfg=TrainConfig(epochs=8, threads=1, seed=0), progress=False)
-    assert m["val_accuracy"] >= 0.80, m["history"]
-    assert m["n_val_pairs"] == 160 and m["n_train_pairs"] == 640
-    assert m["sources"] == {"simulated": 800}
+    m = fit_from_files(path, [panos], out, model_cfg=SMALL, cfg=ACCURACY_TRAIN, progress=False)
+    ARTIFACTS.mkdir(exist_ok=True)
+    shutil.copy(out / "metrics.json", ARTIFACTS / "ranker_metrics.json")  # the figure, for bench/RESULTS.md
+    # 0.852-0.858 over CPU kernel settings and thread counts, 0.836-0.859 over training seeds
+    # (bench/RESULTS.md, "Trained-model tests across CPU kernels"); the flipped 10% caps it near 0.90.
+    assert m["val_accuracy"] >= BAR, m["history"]
+    assert m["n_val_pairs"] == N_PAIRS // 2 and m["n_train_pairs"] == N_PAIRS // 2
+    assert m["sources"] == {"simulated": N_PAIRS}
+    n_tie = sum(j["winner"] == "tie" for j in judgements)
+    assert 0 < m["n_ties"] == n_tie < N_PAIRS // 4
+    assert m["n_train_judgements"] + m["n_val_judgements"] == N_PAIRS - n_tie
     assert {p.name for p in out.iterdir()} == {"model.pt", "metrics.json", "curve.png"}
     assert json.loads((out / "metrics.json").read_text())["val_accuracy"] == m["val_accuracy"]
     _, payload = load_checkpoint(out / "model.pt", expect=SMALL)
     assert payload["data_hash"] == m["data_hash"] and payload["metrics"]["val_accuracy"] == m["val_accuracy"]
-    ARTIFACTS.mkdir(exist_ok=True)
     shutil.copy(out / "curve.png", ARTIFACTS / "ranker_curve.png")
 
 
