@@ -253,6 +253,12 @@ def test_invites_expire_by_default(app, monkeypatch):
     assert r.status_code == 403 and "This invitation link has expired" in r.get_data(as_text=True)
 
 
+@pytest.mark.parametrize("bad", [0, -5, "soon"])
+def test_invites_cannot_be_made_to_last_forever(tmp_path, bad):
+    with pytest.raises(ValueError, match="INVITE_MAX_AGE_S must be a positive number of seconds"):
+        make_app(tmp_path, publish=False, INVITE_MAX_AGE_S=bad)
+
+
 def test_one_invite_is_revoked_with_the_tickets_made_from_it(tmp_path):
     app = make_app(tmp_path, INVITE_REVOCATION_CHECK_S=0.0)
     link, spare = _invite(app, "leaky"), _invite(app, "leaky")

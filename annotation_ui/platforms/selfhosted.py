@@ -145,9 +145,18 @@ class SelfHostedPlatform(CrowdPlatform):
     @classmethod
     def from_settings(cls, settings: Mapping) -> "SelfHostedPlatform":
         max_age = settings.get("INVITE_MAX_AGE_S")
+        if max_age is not None:
+            try:
+                max_age = int(max_age)
+            except (TypeError, ValueError):
+                max_age = 0
+            if max_age <= 0:
+                msg = (f"INVITE_MAX_AGE_S must be a positive number of seconds, got {settings.get('INVITE_MAX_AGE_S')!r}; "
+                       "invites always expire (to end them sooner, use revoke-invite or rotate-secret).")
+                raise PlatformConfigError(msg)
         return cls(
             settings.get("SECRET_KEY") or "",
-            max_age_s=int(max_age) if max_age else None,
+            max_age_s=max_age,
             thanks_url=settings.get("SELFHOSTED_THANKS_URL") or "/thanks",
             salt=settings.get("INVITE_SALT") or INVITE_SALT,
         )
