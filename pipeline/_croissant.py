@@ -31,7 +31,6 @@ header-less CSV, not ``map.gpkg`` (SQLite), nor images.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,11 +94,9 @@ _ORDER = {"bool": 0, "int": 1, "float": 2, "str": 3}
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    from ._io import sha256_file
+
+    return sha256_file(path)
 
 
 def _scalar_kind(v) -> str | None:

@@ -131,7 +131,7 @@ def dataset_card(out: Path, *, pretty_name: str, licenses: list[str], datasheet:
         lines.append(f"license: {ids[0]}")
     else:
         lines += ["license:"] + [f"- {i}" for i in ids]
-    lines += ["language:", "- en", f"size_categories:", f"- {_size_category(rows)}",
+    lines += ["language:", "- en", "size_categories:", f"- {_size_category(rows)}",
               "tags:", "- vision-and-language-navigation", "- openstreetmap", "- street-view", "configs:"]
     for name, splits in configs:
         lines += [f"- config_name: {name}", "  data_files:"]

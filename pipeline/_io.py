@@ -139,3 +139,14 @@ def publish_tree(root: str | os.PathLike, *, file_mode: int = 0o644, dir_mode: i
             p = os.path.join(dirpath, name)
             if not os.path.islink(p):
                 os.chmod(p, file_mode)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Return the hex SHA-256 of a file, read in 1 MiB chunks."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

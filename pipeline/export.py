@@ -71,11 +71,9 @@ class ExportConfig:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    from ._io import sha256_file
+
+    return sha256_file(path)
 
 
 def _safe(name: str) -> str:

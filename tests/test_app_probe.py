@@ -19,8 +19,8 @@ import sqlalchemy as sa
 from botocore.stub import Stubber
 
 from app_conftest_helpers import app  # noqa: F401  (fixture)
-from app_conftest_helpers import (DB_PARAMS, PASSWORD, REGION, arrive, db_url_for, claim, count, csrf_of, make_app, qualify_directly,
-                                  route_form)
+from app_conftest_helpers import (DB_PARAMS, PASSWORD, REGION, arrive, claim, count, csrf_of, db_url_for, make_app,
+                                  qualify_directly, route_form)
 from annotation_ui import db, security
 from annotation_ui.models import Assignment, Submission, Worker
 
