@@ -1,6 +1,7 @@
 # Talk2Nav toolkit: every stage is a file target whose prerequisites are its
-# inputs, its region config and its code, so an up-to-date stage does nothing.
-# Only verbs are phony. `make` alone prints this help.
+# inputs, its region config, its code and the variables that change what it
+# writes, so an up-to-date stage does nothing. Only verbs are phony. `make`
+# alone prints this help.
 
 REGION   ?= helsinki
 PYTHON   ?= python3.11
@@ -8,17 +9,115 @@ VENV     := .venv
 PY       := $(VENV)/bin/python
 D        := data/$(REGION)
 CFG      := data/regions/$(REGION).toml
-PROVIDER ?=
-# Where judgements and descriptions come from: `simulated` (the labelled stand-in
-# crowd, used by the offline demo) or `app` (export from the annotation app).
-CROWD    ?= simulated
 STAGE     = $(PY) -m pipeline
 
 .DEFAULT_GOAL := help
 .PHONY: help demo test install system-deps serve bench clean clean-region
 
+# ------------------------------------------------ variables that change outputs
+#
+# Each variable below changes what a stage writes, so it is a prerequisite of
+# that stage: a stamp file data/<region>/.make/<VARIABLE> holds the value the
+# region's outputs were made with, and is rewritten (made newer) only when the
+# value changes, so changing it reruns the stage it feeds and everything
+# downstream, and repeating it does nothing.
+#
+# Values are sticky per region. Setting one (on the command line or in the
+# environment) records it; leaving it unset means "as last time", so
+# `make pairs` after `make panos PROVIDER=google` keeps the Google panoramas
+# rather than silently re-rendering them, and `make evaluate` after `make demo`
+# keeps the demo's ALLOW_UNREVIEWED=1. Setting it empty (`PROVIDER=`) goes
+# back to the default. With no stamp the default holds, and outputs made
+# before stamps existed count as made with the defaults (no stamp is written
+# and nothing reruns until a non-default value is asked for).
+#
+#   PROVIDER          panos    panorama provider (render|google|mapillary|folder);
+#                              default empty: the config's [panos] provider. The
+#                              stamp holds what was asked for, not the config's
+#                              value (the config is a prerequisite itself), so
+#                              spelling out the config's own provider reruns once.
+#   CROWD             judgements, descriptions, follows: `simulated` (the
+#                              labelled stand-in crowd of the offline demo,
+#                              default) or `app` (the annotation app's export)
+#   ALLOW_UNREVIEWED  export   1 to include descriptions still pending review
+#   RELEASE_URL       export   the release's web page (default: the config's [release] url)
+#   VERSION           evaluate the release version to export and score (default v1;
+#                              it is in export's path, but eval/ is not)
+STAMPS := $(D)/.make
+# $(call neq,A,B): non-empty when the strings A and B differ.
+neq = $(if $(subst x$(1),,x$(2))$(subst x$(2),,x$(1)),1)
+# $(call sticky,VAR,default): make VAR this region's value (set now, else the
+# stamp's, else the default) and define $(STAMP_VAR), the stamp to list as a
+# prerequisite (empty while it is absent and the default holds), and its rule,
+# which runs only when the stamp's content is not VAR's value.
+define sticky
+$(1)_OLD := $$(shell cat $(STAMPS)/$(1) 2>/dev/null)
+$(1)_HAS := $$(wildcard $(STAMPS)/$(1))
+ifeq ($$(filter command line environment override,$$(origin $(1))),)
+$(1) := $$(if $$($(1)_HAS),$$($(1)_OLD),$(2))
+endif
+STAMP_$(1) := $$(if $$($(1)_HAS)$$(call neq,$$($(1)),$(2)),$(STAMPS)/$(1))
+$(STAMPS)/$(1): $$(if $$($(1)_HAS),$$(if $$(call neq,$$($(1)),$$($(1)_OLD)),FORCE),FORCE)
+	@mkdir -p $$(@D)
+	@printf '%s\n' '$$($(1))' > $$@.tmp && mv -f $$@.tmp $$@
+	@echo "$(REGION): $(1)=$$($(1)) (was $$(if $$($(1)_HAS),$$(or $$($(1)_OLD),empty),the default)); what it feeds reruns"
+endef
+FORCE:
+
+ifneq ($(filter-out 0 no false,$(ALLOW_UNREVIEWED)),)
+override ALLOW_UNREVIEWED := 1
+else ifneq ($(ALLOW_UNREVIEWED),)
+override ALLOW_UNREVIEWED :=
+endif
+$(eval $(call sticky,PROVIDER,))
+$(eval $(call sticky,CROWD,simulated))
+$(eval $(call sticky,ALLOW_UNREVIEWED,))
+$(eval $(call sticky,RELEASE_URL,))
+$(eval $(call sticky,VERSION,v1))
+ifeq ($(filter simulated app,$(CROWD)),)
+$(error CROWD must be simulated or app, not "$(CROWD)")
+endif
+
+# ------------------------------------------------------------ code the stages run
+#
+# Each stage depends on the project files its module runs: the .py files of the
+# project's packages (pipeline/, ranking/, annotation_ui/, navigation/, ...)
+# that it imports, directly or through other project modules, at top level or
+# inside functions, with their packages' __init__.py and the data files beside
+# them that they name (annotation_ui/migrations/). pipeline/_deps.py reads that
+# from the import statements (stdlib ast; it imports nothing, so it needs no
+# virtualenv) and the result is cached in $(DEPS_MK), remade (about a second)
+# when any project .py file or this Makefile changes; Make then restarts with
+# the new lists. Derived, not hand-listed: hand lists went stale (routes ignored
+# graph.py, _io.py and config.py). Per stage, not "the whole package": an edit
+# to pipeline/export.py must not rerun the 3-minute panorama stage, while one to
+# pipeline/_io.py, which panos does run, must. Not seen: modules imported by a
+# name in a string (importlib), the dispatcher pipeline/__main__.py (it maps
+# stage names to modules and is left out on purpose), third-party packages.
+DEPS_MK := data/.make/deps.mk
+DEPS_PY  = $(if $(wildcard $(PY)),$(PY),$(PYTHON))
+PKGS    := $(patsubst %/__init__.py,%,$(wildcard */__init__.py))
+PROJECT_PY := $(wildcard $(foreach p,$(PKGS),$(p)/*.py $(p)/*/*.py $(p)/*/*/*.py))
+# stage (or recipe) = the module it runs
+STAGE_MODULES := osm=pipeline.osm graph=pipeline.graph routes=pipeline.routes \
+	panos=pipeline.panoramas.stage pairs=ranking.pairs simulate_rank=ranking.simulate \
+	ranker=ranking.train landmarks=pipeline.landmarks simulate_crowd=annotation_ui.simulate \
+	app=annotation_ui.__main__ curate=pipeline.curate export=pipeline.export evaluate=pipeline.evaluate
+$(DEPS_MK): $(PROJECT_PY) Makefile
+	@mkdir -p $(@D)
+	@$(DEPS_PY) pipeline/_deps.py $(STAGE_MODULES) > $@.tmp && mv -f $@.tmp $@
+-include $(DEPS_MK)
+# $(call code,STAGE): STAGE's files ($(wildcard) drops one deleted since the cache was made).
+code = $(wildcard $(DEPS_$(1)))
+# Where CROWD=app takes its records from: the app's database, which Make cannot
+# see; after new crowd work, rerun the export with `make -W $(D)/pairs/tasks.jsonl judgements descriptions CROWD=app`.
+CROWD_CODE = $(if $(filter app,$(CROWD)),$(call code,app),$(call code,$(1)))
+
 help: ## show this help
-	@echo "Usage: make <target> [REGION=$(REGION)] [PROVIDER=render|google|mapillary|folder]"
+	@echo "Usage: make <target> [REGION=$(REGION)] [PROVIDER=render|google|mapillary|folder] [CROWD=simulated|app]"
+	@echo "       [ALLOW_UNREVIEWED=1] [RELEASE_URL=https://...] [VERSION=v1]; these stick per region (VAR= resets one)"
+	@echo "       and changing one reruns the stages it feeds. Now for $(REGION): PROVIDER=$(or $(PROVIDER),<the config's>)" \
+		"CROWD=$(CROWD) ALLOW_UNREVIEWED=$(or $(ALLOW_UNREVIEWED),<no>) RELEASE_URL=$(or $(RELEASE_URL),<the config's>) VERSION=$(VERSION)"
 	@echo
 	@grep -hE '^[a-zA-Z_%/.$$()-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | \
 		awk -F'\t' '{printf "  \033[1m%-12s\033[0m %s\n", $$1, $$2}'
@@ -51,31 +150,31 @@ system-deps: ## install Debian's chromium and nginx for the browser and proxy te
 # --------------------------------------------------------------------- stages
 
 osm: $(D)/osm/source.json ## fetch (Overpass) or locate the region's OSM data
-$(D)/osm/source.json: $(CFG) pipeline/osm.py pipeline/overpass.py | $(VENV)/.installed
+$(D)/osm/source.json: $(CFG) $(call code,osm) | $(VENV)/.installed
 	$(STAGE) osm --region $(REGION)
 
 graph: $(D)/graph/stats.json ## build the densified directed city graph, buildings and POIs (+ map.png, graph.graphml for osmnx)
-$(D)/graph/stats.json: $(D)/osm/source.json $(CFG) pipeline/graph.py pipeline/_graphml.py pipeline/osm.py pipeline/config.py | $(VENV)/.installed
+$(D)/graph/stats.json: $(D)/osm/source.json $(CFG) $(call code,graph) | $(VENV)/.installed
 	$(STAGE) graph --region $(REGION)
 
 routes: $(D)/routes.jsonl ## sample routes: K-means source/destination, A* path (+ routes.png)
-$(D)/routes.jsonl: $(D)/graph/stats.json $(CFG) pipeline/routes.py pipeline/_astar.py | $(VENV)/.installed
+$(D)/routes.jsonl: $(D)/graph/stats.json $(CFG) $(call code,routes) | $(VENV)/.installed
 	$(STAGE) routes --region $(REGION)
 
 # summary.json is written only by a run that reached every node (an interrupted run
 # rewrites the index but not the summary), so it is the stage's completion marker.
 panos: $(D)/panos/summary.json ## heading-centred 360 panoramas + left/front/right/rear views per route node (PROVIDER=...)
-$(D)/panos/summary.json: $(D)/routes.jsonl $(D)/graph/stats.json $(CFG) $(wildcard pipeline/panoramas/*.py) | $(VENV)/.installed
+$(D)/panos/summary.json: $(D)/routes.jsonl $(D)/graph/stats.json $(CFG) $(STAMP_PROVIDER) $(call code,panos) | $(VENV)/.installed
 	$(STAGE) panos --region $(REGION) $(if $(PROVIDER),--provider $(PROVIDER))
 
 pairs: $(D)/pairs/tasks.jsonl ## sample "which is the better landmark" pairs for the crowd
-$(D)/pairs/tasks.jsonl: $(D)/panos/summary.json $(CFG) ranking/pairs.py | $(VENV)/.installed
+$(D)/pairs/tasks.jsonl: $(D)/panos/summary.json $(CFG) $(call code,pairs) | $(VENV)/.installed
 	$(STAGE) pairs --region $(REGION) --panos $(D)/panos --out $@
 
 # Judgements come from the annotation app (CROWD=app: `python -m annotation_ui export`)
 # or, for the offline demo, from the labelled simulated crowd (CROWD=simulated).
 judgements: $(D)/crowd/judgements.jsonl ## pairwise judgements (simulated crowd, or the app's export with CROWD=app)
-$(D)/crowd/judgements.jsonl: $(D)/pairs/tasks.jsonl ranking/simulate.py | $(VENV)/.installed
+$(D)/crowd/judgements.jsonl: $(D)/pairs/tasks.jsonl $(STAMP_CROWD) $(call CROWD_CODE,simulate_rank) | $(VENV)/.installed
 ifeq ($(CROWD),simulated)
 	$(STAGE) simulate-rank --tasks $< --panos $(D)/panos --region $(REGION) --out $@
 else
@@ -83,11 +182,11 @@ else
 endif
 
 ranker: $(D)/ranker/model.pt ## train the Siamese Huber-rank landmark scorer (+ curve.png, scores.parquet)
-$(D)/ranker/model.pt: $(D)/crowd/judgements.jsonl $(CFG) $(wildcard ranking/*.py) | $(VENV)/.installed
+$(D)/ranker/model.pt: $(D)/crowd/judgements.jsonl $(CFG) $(call code,ranker) | $(VENV)/.installed
 	$(STAGE) ranker --region $(REGION) --judgements $< --panos $(D)/panos --out $(D)/ranker
 
 landmarks: $(D)/landmarks.jsonl ## choose 3 landmarks per route (exact submodular selection) + landmark_plots/
-$(D)/landmarks.jsonl: $(D)/graph/stats.json $(D)/routes.jsonl $(D)/panos/summary.json $(D)/ranker/model.pt $(CFG) pipeline/landmarks.py pipeline/_select.py | $(VENV)/.installed
+$(D)/landmarks.jsonl: $(D)/graph/stats.json $(D)/routes.jsonl $(D)/panos/summary.json $(D)/ranker/model.pt $(CFG) $(call code,landmarks) | $(VENV)/.installed
 	$(STAGE) landmarks --region $(REGION) --graph $(D)/graph --routes $(D)/routes.jsonl --panos $(D)/panos --out $@
 
 descriptions: $(D)/crowd/descriptions.jsonl ## route descriptions (simulated describer, or the app's export with CROWD=app)
@@ -96,7 +195,7 @@ follows: $(D)/crowd/follows.jsonl ## walks following the descriptions + the Huma
 # port): it imports the tasks, qualifies, steps every route, submits; then
 # simulated followers walk the stored descriptions through the follow task
 # (never a route they described); then it exports. One recipe, both files.
-$(D)/crowd/descriptions.jsonl $(D)/crowd/follows.jsonl &: $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/pairs/tasks.jsonl annotation_ui/simulate.py annotation_ui/follow.py annotation_ui/navigation.py | $(VENV)/.installed
+$(D)/crowd/descriptions.jsonl $(D)/crowd/follows.jsonl &: $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/pairs/tasks.jsonl $(STAMP_CROWD) $(call CROWD_CODE,simulate_crowd) | $(VENV)/.installed
 ifeq ($(CROWD),simulated)
 	$(PY) -m annotation_ui.simulate --region $(REGION) --through-app --out $(D)/crowd/
 else
@@ -104,21 +203,20 @@ else
 endif
 
 curate: $(D)/curated/descriptions.jsonl ## clean and spell-check descriptions, flag guideline breaches (+ report.md)
-$(D)/curated/descriptions.jsonl: $(D)/crowd/descriptions.jsonl $(D)/graph/stats.json $(CFG) pipeline/curate.py pipeline/_spell.py | $(VENV)/.installed
+$(D)/curated/descriptions.jsonl: $(D)/crowd/descriptions.jsonl $(D)/graph/stats.json $(CFG) $(call code,curate) | $(VENV)/.installed
 	$(STAGE) curate --region $(REGION)
 
-VERSION ?= v1
 # The demo's simulated descriptions are never reviewed by a person, so it exports
 # with ALLOW_UNREVIEWED=1; the datasheet and manifest record that.
 export: $(D)/release/$(VERSION)/checksums.sha256 ## write the versioned release (ALLOW_UNREVIEWED=1 to include pending reviews, RELEASE_URL=https://... its web page)
-$(D)/release/$(VERSION)/checksums.sha256: $(D)/curated/descriptions.jsonl $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/panos/summary.json $(D)/graph/stats.json $(CFG) pipeline/export.py pipeline/splits.py pipeline/memory.py pipeline/env.py pipeline/_stats.py pipeline/_release_schema.py pipeline/_croissant.py pipeline/_hfcard.py pipeline/_graphml.py | $(VENV)/.installed
+$(D)/release/$(VERSION)/checksums.sha256: $(D)/curated/descriptions.jsonl $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/panos/summary.json $(D)/graph/stats.json $(CFG) $(STAMP_ALLOW_UNREVIEWED) $(STAMP_RELEASE_URL) $(call code,export) | $(VENV)/.installed
 	$(STAGE) export --region $(REGION) --version $(VERSION) $(if $(ALLOW_UNREVIEWED),--allow-unreviewed) $(if $(RELEASE_URL),--url $(RELEASE_URL))
 
 # The random walk (20 walks per episode, every split: a walk learns nothing, so
 # all 12 demo routes count) and the shortest-path oracle, beside the paper's
 # Random row; oracle.json is written first, so random.json marks completion.
 evaluate: $(D)/eval/random.json ## score the random-walk and oracle baselines on the release (+ random.png, oracle.json)
-$(D)/eval/random.json: $(D)/release/$(VERSION)/checksums.sha256 pipeline/evaluate.py pipeline/env.py pipeline/_navkernels.py | $(VENV)/.installed
+$(D)/eval/random.json: $(D)/release/$(VERSION)/checksums.sha256 $(STAMP_VERSION) $(call code,evaluate) | $(VENV)/.installed
 	$(STAGE) evaluate --release $(D)/release/$(VERSION) --split all --baseline oracle --out $(D)/eval/oracle.json
 	$(STAGE) evaluate --release $(D)/release/$(VERSION) --split all --baseline random --repeats 20 --out $@
 

@@ -611,7 +611,7 @@ def follow_items_from_release(s: Session, release_dir: str | Path, *, region: st
     ``rel-<version>-<record id>``; describers of the record's route known to this
     app are kept off it.
     """
-    from pipeline.release import load_release
+    from navigation.release import load_release
 
     from .models import Submission
     from .navigation import GraphMissingError, region_graph

@@ -1,7 +1,7 @@
 """The street graph a follower walks on, and the metrics a walk is scored with.
 
-This module is the app's only contact with ``pipeline.env`` (the paper's action
-space) and ``pipeline.evaluate`` (NE, SR, SPL, nDTW, SDTW, TC, SPD, SED), so
+This module is the app's only contact with ``navigation.env`` (the paper's action
+space) and ``navigation.evaluate`` (NE, SR, SPL, nDTW, SDTW, TC, SPD, SED), so
 humans and models move and are scored by the same code.
 
 Actions are the paper's nine (section 4): ``i = 0..7`` moves towards
@@ -37,26 +37,26 @@ class Move:
     moved: bool
 
 
-# -- the contact points with pipeline.env / pipeline.evaluate ----------------------------
+# -- the contact points with navigation.env / navigation.evaluate --------------------
 def _build(nodes, edges):
     """Return ``(env, graph)``: the paper's relative-action environment on one shared graph."""
-    from pipeline.env import Graph, GraphEnv
+    from navigation.env import Graph, GraphEnv
 
     graph = Graph(nodes, edges)
     return GraphEnv(graph, mode="relative", no_road="nearest"), graph
 
 
 def _env_step(env, node: int, heading_deg: float, action: int) -> tuple[int, float]:
-    """One move in ``pipeline.env``: relative action -> (next node, new heading)."""
-    from pipeline.env import State
+    """One move in ``navigation.env``: relative action -> (next node, new heading)."""
+    from navigation.env import State
 
     state, _ = env.step(State(int(node), float(heading_deg)), int(action))
     return int(state.node), float(state.heading_deg)
 
 
 def _score(graph, gold: list[int], pred: list[int], threshold_m: float, extra: float) -> dict:
-    """Score one walk with ``pipeline.evaluate`` (the metrics the models are scored with)."""
-    from pipeline.evaluate import score_episode
+    """Score one walk with ``navigation.evaluate`` (the metrics the models are scored with)."""
+    from navigation.evaluate import score_episode
 
     return score_episode(graph, list(gold), list(pred), threshold_m=threshold_m, extra=extra)
 

@@ -4,17 +4,11 @@ Each subclasses the nearest built-in so callers can catch broadly. The CLI turns
 any ``PipelineError`` into one line on stderr and exit status 2.
 """
 
-
-class PipelineError(Exception):
-    """Base class for errors a user can fix (bad input, bad settings)."""
-
-
-class ConfigError(PipelineError, ValueError):
-    """A region config or command-line setting is missing or invalid."""
-
-
-class InputFileError(PipelineError, ValueError):
-    """An input file is missing, empty, corrupt or in an unknown format."""
+# The base class and the two errors the navigation side raises live in navigation.errors
+# (navigation imports nothing from pipeline); these are the same class objects, so every
+# ``except PipelineError`` / ``except InputFileError`` matches what navigation raises.
+from navigation.errors import ConfigError, InputFileError  # noqa: F401
+from navigation.errors import NavigationError as PipelineError
 
 
 class EmptyRegionError(PipelineError, ValueError):

@@ -54,6 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
+from navigation.release import panoid_nodes  # noqa: F401  (moved: the evaluator reads it)
+
 #: What a panoid may not hold: the files are comma-separated lines.
 _BAD_PANOID = re.compile(r"[,\s]")
 
@@ -251,30 +253,3 @@ def for_inputs(inputs) -> TouchdownGraph:
         td = TouchdownGraph.build(inputs.nodes, inputs.edges, inputs.panos)
         inputs._touchdown_graph = td
     return td
-
-
-def panoid_nodes(release_root: str | Path) -> dict[str, int]:
-    """Return panorama id -> graph node of a release: every Touchdown panoid and every pano of panos/index.parquet."""
-    root = Path(release_root)
-    out: dict[str, int] = {}
-    idx = root / "panos" / "index.parquet"
-    if idx.exists():
-        import pyarrow.parquet as pq
-
-        t = pq.read_table(idx, columns=["pano_id", "node_id"])
-        out.update(zip((str(x) for x in t.column("pano_id").to_pylist()),
-                       (int(x) for x in t.column("node_id").to_pylist())))
-    precise, plain = root / "graph" / "nodes_precise.csv", root / "graph" / "nodes.txt"
-    if precise.exists():
-        with open(precise, encoding="utf-8") as fh:
-            next(fh, None)
-            for line in fh:
-                p, nid = line.split(",", 2)[:2]
-                out[p] = int(nid)
-    elif plain.exists():  # line i is node i (releases before nodes_precise.csv had a header row here)
-        with open(plain, encoding="utf-8") as fh:
-            lines = [ln.split(",", 1)[0] for ln in fh if ln.strip()]
-        if lines and lines[0] == "panoid":
-            lines = lines[1:]
-        out.update((p, i) for i, p in enumerate(lines))
-    return out

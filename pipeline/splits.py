@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SPLITS = ("train", "val", "test")
+from navigation.release import SPLITS  # noqa: F401  (one definition, shared with the release reader)
+
 DEFAULT_FRACTIONS = (0.7, 0.1, 0.2)
 LEVELS = (1, 2, 3, 4)
 

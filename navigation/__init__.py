@@ -1,0 +1,21 @@
+"""The model side of Talk2Nav: read a release, move in it, score trajectories.
+
+``pipeline`` produces releases; ``navigation`` consumes them, and imports
+nothing from ``pipeline``, ``ranking`` or ``annotation_ui`` (so a model author
+needs numpy, pandas, pyarrow, numba and, for the ``Dataset``, torch; no flask,
+boto3 or OSM tooling). Modules:
+
+- :mod:`navigation.release`: ``load_release``, ``Release``, ``RouteRecord`` ...;
+  ``NavigationDataset`` and ``collate_routes`` (torch, imported on first use,
+  from :mod:`navigation.dataset`).
+- :mod:`navigation.env`: the ``Graph``, the paper's nine actions (``GraphEnv``),
+  the gym-style ``NavEnv`` over a release's levels, the random-walk baseline.
+- :mod:`navigation.evaluate`: SPL, NE, SR, TC, SPD, SED, nDTW, SDTW (``Scores``,
+  ``evaluate_release``) and the CLI ``python -m navigation evaluate``.
+- :mod:`navigation.memory`, :mod:`navigation.projection`: the memory image and
+  the panorama views of an observation; ``_navkernels``, ``_astar``: numba kernels.
+
+The old names (``pipeline.env``, ``pipeline.evaluate``, ``pipeline.release``,
+``python -m pipeline evaluate``) still work: they are these modules.
+Importing this package is cheap: it imports no submodule.
+"""

@@ -1,0 +1,53 @@
+"""Command-line entry point: ``python -m navigation evaluate [options]``.
+
+The same command as ``python -m pipeline evaluate``, without the pipeline's install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from .errors import NavigationError
+
+#: Libraries that log their own timings at INFO; the CLI keeps them to warnings.
+NOISY_LOGGERS = ("numba", "matplotlib", "PIL", "fontTools")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import evaluate
+
+    parser = argparse.ArgumentParser(prog="python -m navigation",
+                                     description="Score navigation predictions (or a baseline) on a Talk2Nav release.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="<command>", title="commands")
+    p = sub.add_parser("evaluate", aliases=["eval"], help=evaluate.__doc__.splitlines()[0],
+                       description=evaluate.__doc__.splitlines()[0])
+    evaluate.add_arguments(p)
+    p.set_defaults(_run=evaluate.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if not args.command:
+        parser.print_help()
+        return 0
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname).1s %(name)s: %(message)s" if args.verbose else "%(message)s")
+    for noisy in NOISY_LOGGERS:
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    try:
+        return int(args._run(args) or 0)
+    except NavigationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,761 @@
+"""Score navigation predictions against a release: SPL, NE, steps, SR, TC, SPD, SED, nDTW, SDTW.
+
+``python -m navigation evaluate --release DIR --split test --predictions FILE.json``
+prints a table per difficulty level (1-4 landmarks and All) and, with
+``--out``, writes the same as JSON, plus the paper's figure (SPL, navigation
+error and steps against the extra trajectory length 0-300% and against the
+destination threshold) as a PNG. ``--baseline random|oracle`` makes the
+predictions itself. ``python -m pipeline evaluate`` (and its alias ``eval``) is the
+same command, as a pipeline stage.
+
+Predictions are the R2R submission shape: a JSON list (or JSON lines) of
+``{"instr_id": ..., "trajectory": [node_id, ...]}``. ``instr_id`` is the
+release record id itself (``desc-...-0`` for a full route, ``desc-...-0/L2-1``
+for a 2-landmark sub-route): one record is one instruction, so R2R's
+``<path_id>_<k>`` has nothing left to encode, and a single file can hold every
+level. ``id`` is read as a synonym (the earlier JSON-lines format). A
+trajectory item is a node id (an int or its digits), a panorama id of the
+release (Touchdown's ``route_panoids``, so a Touchdown-style trajectory of
+pano ids scores as it is), or an R2R ``[node_id, heading, elevation]`` triple
+of either; only the node is used. Instead of ``trajectory`` an entry may give
+``actions`` (0-8), rolled out from the start node and heading with
+``--mode`` and ``--no-road`` (see :mod:`navigation.env`).
+
+Every trajectory is checked before anything is scored: its instr_id is a
+record of the split, appears once, it starts at the start node, every node
+exists and every move is an edge. All problems are collected and reported in
+one line that names the file. Ids of the split at a level not asked for are
+skipped. A record without a prediction is ``missing`` and, as leaderboards do,
+scores as a failure (SR and SPL 0, NE the start's distance to the goal);
+``--only-submitted`` scores only the submitted episodes and says so. ``--out``
+holds every episode's metrics (``per_episode``).
+
+Budget: a trajectory longer than the ground truth x (1 + ``extra``) metres
+is cut to its longest prefix within the budget (paper section 5: 30% extra).
+A repeated node (the agent stayed put) is not a move and is dropped first.
+
+Definitions (/work/shared/DESIGN.md, "Metrics"), per episode, then averaged:
+
+* **NE** ``ne_m``: the *straight-line* (great-circle) distance in metres from
+  the final node to the goal; ``ne_graph_m`` is the same along the graph.
+* **Success** ``success``: NE <= ``threshold_m`` (100 m in the paper).
+* **SPL**: S * l / max(p, l), l the shortest-path length start -> goal along
+  the graph, p the length of the (truncated) trajectory; ``path_length_m`` is
+  that p as walked (a path that stops short is shorter than l).
+* **Steps** ``steps``: moves made (all episodes; ``steps_success``: over
+  successful episodes only, the paper's wording).
+* **TC** (Touchdown): the final node is the goal or joined to it by an edge.
+* **SPD** ``spd_m``: the shortest-path distance along the graph from the final
+  node to the goal, in metres (Touchdown's code counts edges; ours are weighted).
+* **SED**: TC * (1 - Levenshtein(Q, R) / max(|Q|, |R|)) over node sequences.
+* **nDTW**: exp(-DTW(R, Q) / (|R| * d_th)), the DTW step cost the great-circle
+  distance between nodes, d_th = ``threshold_m``; **SDTW** = S * nDTW.
+
+Rates are fractions in the JSON and percentages in the printed table (as in
+the paper's tables).
+
+Speed: everything runs on flat arrays. One Dijkstra per distinct goal (on the
+reversed graph, stopped once the episodes' nodes are settled) gives the graph
+distances, and one numba pass computes DTW and Levenshtein for *every prefix*
+of every trajectory at once, so the budget and threshold sweeps of the figure
+are array lookups, not re-scoring.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .env import MODES, NO_ROAD, STOP, Graph
+
+log = logging.getLogger(__name__)
+
+DEFAULT_EXTRA = 0.3
+DEFAULT_THRESHOLD_M = 100.0
+LEVEL_KEYS = ("1", "2", "3", "4", "all")
+SPLIT_CHOICES = ("train", "val", "test", "all")
+#: The figure's x axes: extra trajectory length (0-300%) and the destination threshold.
+SWEEP_EXTRA = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0)
+SWEEP_THRESHOLD_M = (10.0, 25.0, 50.0, 75.0, 100.0, 150.0, 200.0, 250.0, 300.0)
+#: Per-episode metrics, in the order the table prints them.
+METRICS = ("spl", "ne_m", "steps", "success", "tc", "spd_m", "sed", "ndtw", "sdtw", "ne_graph_m", "path_length_m",
+           "shortest_m", "truncated")
+RATES = ("spl", "success", "tc", "sed", "ndtw", "sdtw", "truncated")
+#: The paper's "Random" rows: Table 5 (SPL by landmarks) and Table 3 (4 landmarks: SPL, NE, total steps).
+PAPER_RANDOM = {"1": {"spl": 0.3105}, "2": {"spl": 0.1695}, "3": {"spl": 0.0904},
+                "4": {"spl": 0.0288, "ne_m": 1986.23, "steps": 52.1}}
+_EPS = 1e-9
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def _flatten(seqs, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(ptr, nodes)`` of node sequences with consecutive repeats (stays) dropped."""
+    lens = np.fromiter((len(s) for s in seqs), dtype=np.int64, count=len(seqs))
+    if (lens == 0).any():
+        msg = f"Every {what} needs at least one node; {int((lens == 0).sum()):,} are empty."
+        raise ValueError(msg)
+    flat = np.concatenate([np.asarray(s, dtype=np.int64).reshape(-1) for s in seqs]) if seqs else np.zeros(0, np.int64)
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    keep = np.ones(flat.size, dtype=bool)
+    keep[1:] = flat[1:] != flat[:-1]
+    keep[starts] = True
+    counts = np.add.reduceat(keep.astype(np.int64), starts) if seqs else np.zeros(0, np.int64)
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), flat[keep]
+
+
+def _step_lengths(graph: Graph, ptr: np.ndarray, nodes: np.ndarray, what: str) -> np.ndarray:
+    """Return the length of the move into each position (0 at each start); raise on a node or move off the graph."""
+    from . import _navkernels as K
+
+    bad = (nodes < 0) | (nodes >= graph.n)
+    if bad.any():
+        msg = f"The {what} visits node {int(nodes[bad][0])}, which is not in the graph (0..{graph.n - 1})."
+        raise ValueError(msg)
+    inner = np.ones(nodes.size, dtype=bool)
+    inner[ptr[:-1]] = False  # the first node of an episode is reached by no move
+    pos = np.flatnonzero(inner)
+    k = K.find_edges(graph.indptr, graph.indices, nodes[pos - 1], nodes[pos])
+    if (k < 0).any():
+        i = int(pos[k < 0][0])
+        msg = f"The {what} steps from node {int(nodes[i - 1])} to node {int(nodes[i])}, which no edge joins."
+        raise ValueError(msg)
+    out = np.zeros(nodes.size)
+    out[pos] = graph.weights[k]
+    return out
+
+
+def _cumsum_within(ptr: np.ndarray, x: np.ndarray) -> np.ndarray:
+    c = np.cumsum(x)
+    base = np.concatenate([[0.0], c])[ptr[:-1]]
+    return c - np.repeat(base, np.diff(ptr))
+
+
+class Scores:
+    """Every metric of a batch of episodes at every prefix of its trajectories; :meth:`at` applies a budget.
+
+    ``golds[e]`` and ``preds[e]`` are node sequences. A prediction must start
+    at its gold start node and move along edges; anything else raises
+    ``ValueError``. ``missing[e]`` marks an episode with no prediction (its
+    ``preds[e]`` is the start node alone): it scores as a failure, SR, SPL,
+    TC, SED, nDTW and SDTW 0, with NE, SPD and ``ne_graph_m`` the start's
+    distance to the goal and no steps, as leaderboards score a missing entry.
+    """
+
+    def __init__(self, graph: Graph, golds, preds, missing=None):
+        from . import _navkernels as K
+
+        if len(golds) != len(preds):
+            msg = f"golds and preds must pair up, got {len(golds):,} and {len(preds):,}."
+            raise ValueError(msg)
+        self.missing = np.zeros(len(golds), dtype=bool) if missing is None else np.asarray(missing, dtype=bool)
+        if self.missing.shape != (len(golds),):
+            msg = f"missing must flag each of the {len(golds):,} episodes, got shape {self.missing.shape}."
+            raise ValueError(msg)
+        self.graph = graph
+        self.gptr, self.gold = _flatten(golds, "ground-truth route")
+        self.pptr, self.pred = _flatten(preds, "trajectory")
+        E = len(golds)
+        self.n = E
+        g_first, p_first = self.gold[self.gptr[:-1]], self.pred[self.pptr[:-1]]
+        if (g_first != p_first).any():
+            e = int(np.flatnonzero(g_first != p_first)[0])
+            msg = f"The trajectory starts at node {int(p_first[e])}, not at the route's start node {int(g_first[e])}."
+            raise ValueError(msg)
+        self.gold_m = _cumsum_within(self.gptr, _step_lengths(graph, self.gptr, self.gold, "ground-truth route"))
+        self.gold_len_m = self.gold_m[self.gptr[1:] - 1]
+        self.cum_m = _cumsum_within(self.pptr, _step_lengths(graph, self.pptr, self.pred, "trajectory"))
+        self.plen = np.diff(self.pptr)
+        self.glen = np.diff(self.gptr)
+        self.goal = self.gold[self.gptr[1:] - 1]
+        goal_at = np.repeat(self.goal, self.plen)
+        # Graph distances to the goal: each trajectory's nodes, then its start (for l).
+        tptr = self.pptr + np.arange(E + 1)
+        targets = np.empty(self.pred.size + E, dtype=np.int64)
+        targets[np.arange(self.pred.size) + np.repeat(np.arange(E), self.plen)] = self.pred
+        targets[tptr[1:] - 1] = g_first
+        order = np.argsort(self.goal, kind="stable").astype(np.int64)
+        d = K.distances_to_goals(graph.rindptr, graph.rindices, graph.rweights, self.goal, order, tptr, targets)
+        self.shortest_m = d[tptr[1:] - 1]
+        self.graph_m = np.delete(d, tptr[1:] - 1)
+        self.ne_at = K.great_circle_m(graph.xyz, self.pred, goal_at)
+        self.tc_at = K.adjacent_or_equal(graph.indptr, graph.indices, self.pred, goal_at)
+        self.dtw_at, self.lev_at = K.prefix_dtw_levenshtein(self.gptr, self.gold, self.pptr, self.pred, graph.xyz)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def cut(self, extra: float | None) -> np.ndarray:
+        """Return how many nodes of each trajectory the budget keeps (``extra=None``: no budget)."""
+        if extra is None or self.n == 0:
+            return self.plen.copy()
+        budget = self.gold_len_m * (1.0 + float(extra)) * (1.0 + _EPS) + _EPS
+        ok = self.cum_m <= np.repeat(budget, self.plen)
+        return np.add.reduceat(ok.astype(np.int64), self.pptr[:-1])  # cum_m grows along a trajectory
+
+    def trajectories(self, extra: float | None = None) -> list[list[int]]:
+        """Return the scored trajectories (stays dropped, cut at the budget)."""
+        keep = self.cut(extra)
+        return [self.pred[a : a + k].tolist() for a, k in zip(self.pptr[:-1].tolist(), keep.tolist())]
+
+    def at(self, *, extra: float | None = DEFAULT_EXTRA, threshold_m: float = DEFAULT_THRESHOLD_M) -> dict[str, np.ndarray]:
+        """Return every per-episode metric for one budget and one destination threshold."""
+        keep = self.cut(extra)
+        idx = self.pptr[:-1] + keep - 1
+        ne = self.ne_at[idx]
+        s = (ne <= threshold_m + 1e-6).astype(float)  # 1 micrometre of rounding in the great-circle distance
+        l, walked = self.shortest_m, self.cum_m[idx]
+        p = np.where(walked <= l * (1.0 + _EPS) + _EPS, l, walked)  # SPL: the shortest path up to rounding is shortest
+        denom = np.maximum(p, l)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            spl = np.where(denom > 0, s * l / np.where(denom > 0, denom, 1.0), s)
+        ndtw = np.exp(-self.dtw_at[idx] / (self.glen * threshold_m))
+        tc = self.tc_at[idx].astype(float)
+        sed = tc * (1.0 - self.lev_at[idx] / np.maximum(self.glen, keep))
+        steps = (keep - 1).astype(float)
+        out = {"spl": spl, "ne_m": ne, "steps": steps, "success": s, "tc": tc, "spd_m": self.graph_m[idx], "sed": sed,
+               "ndtw": ndtw, "sdtw": s * ndtw, "ne_graph_m": self.graph_m[idx], "path_length_m": walked.copy(),
+               "shortest_m": l.copy(), "truncated": (keep < self.plen).astype(float)}
+        if self.missing.any():  # no prediction: a failure, whatever the start's distance to the goal
+            for k in ("spl", "success", "tc", "sed", "ndtw", "sdtw"):
+                out[k] = np.where(self.missing, 0.0, out[k])
+        return out
+
+
+def score_trajectories(graph: Graph, golds, preds) -> Scores:
+    """Score a batch of (gold, predicted) node sequences at every prefix; see :class:`Scores`."""
+    return Scores(graph, golds, preds)
+
+
+def score_episode(graph: Graph, gold_nodes, pred_nodes, *, threshold_m: float = DEFAULT_THRESHOLD_M,
+                  extra: float | None = None) -> dict:
+    """Return every metric of one episode; ``extra`` cuts the trajectory at the budget (None: no budget)."""
+    per = Scores(graph, [list(gold_nodes)], [list(pred_nodes)]).at(extra=extra, threshold_m=threshold_m)
+    out = {k: float(v[0]) for k, v in per.items()}
+    out["steps"] = int(out["steps"])
+    out["truncated"] = bool(out["truncated"])
+    return out
+
+
+def _finite_mean(x: np.ndarray) -> float | None:
+    if x.size == 0:
+        return None
+    m = float(np.mean(x))
+    return m if np.isfinite(m) else None
+
+
+def mean_metrics(per: dict[str, np.ndarray], mask: np.ndarray | None = None) -> dict:
+    """Average per-episode metrics (over ``mask``); ``steps_success`` averages over successful episodes."""
+    sel = {k: (v if mask is None else v[mask]) for k, v in per.items()}
+    out = {k: _finite_mean(sel[k]) for k in METRICS}
+    ok = sel["success"] > 0
+    out["steps_success"] = _finite_mean(sel["steps"][ok])
+    out["episodes"] = int(sel["spl"].size)
+    return out
+
+
+def evaluate(graph: Graph, episodes, *, threshold_m: float = DEFAULT_THRESHOLD_M, extra: float | None = None) -> dict:
+    """Average the metrics over ``episodes`` of (gold, predicted) node sequences."""
+    golds, preds = [g for g, _ in episodes], [p for _, p in episodes]
+    out = mean_metrics(Scores(graph, golds, preds).at(extra=extra, threshold_m=threshold_m)) if episodes else \
+        {**{k: None for k in METRICS}, "steps_success": None, "episodes": 0}
+    out["threshold_m"] = threshold_m
+    out["extra"] = extra
+    out["ne_kind"] = "straight-line (great-circle); ne_graph_m and spd_m are along the graph"
+    return out
+
+
+# --------------------------------------------------------------------------- predictions
+
+
+def read_predictions(path: str | Path) -> tuple[list, str]:
+    """Read a predictions file: a JSON list (R2R) or JSON lines; return the entries and how to name one."""
+    from . import _io
+    from .errors import InputFileError
+
+    path = Path(path)
+    if not path.is_file():
+        msg = f"Predictions file {str(path)!r} does not exist."
+        raise InputFileError(msg)
+    if path.suffix not in (".jsonl", ".gz"):
+        text = path.read_text(encoding="utf-8")
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as e:
+            if not text.lstrip().startswith("{"):
+                msg = f"{str(path)!r} is not valid JSON ({e.msg} at line {e.lineno}); write a list of " \
+                      '{"instr_id", "trajectory"} objects.'
+                raise InputFileError(msg) from e
+        else:
+            if isinstance(doc, dict) and ("instr_id" in doc or "id" in doc):
+                return [doc], "entry"
+            if not isinstance(doc, list):
+                msg = f'{str(path)!r} must hold a JSON list of {{"instr_id", "trajectory"}} objects (the R2R ' \
+                      f"submission shape), got a JSON {type(doc).__name__}."
+                raise InputFileError(msg)
+            return doc, "entry"
+    return _io.read_jsonl(path), "line"
+
+
+_DIGITS = re.compile(r"[0-9]+")
+
+
+def trajectory_nodes(traj, panoids: dict[str, int] | None = None) -> tuple[list[int] | None, str | None]:
+    """Return ``(node ids, None)`` for a trajectory, or ``(None, what is wrong)``.
+
+    An item is a node id (an int, or its digits as a string), a panorama id
+    of the release (``panoids``: Touchdown's ``route_panoids`` of
+    ``graph/nodes.txt``, or any ``pano_id`` of ``panos/index.parquet``), or an
+    R2R ``[viewpoint, heading, elevation]`` triple of either. A string that is
+    a panorama id is read as one, else as node digits.
+    """
+    if not isinstance(traj, list) or not traj:
+        return None, "'trajectory' must be a non-empty list of node ids or panorama ids"
+    out = []
+    for k, x in enumerate(traj, 1):
+        if isinstance(x, list) and x:
+            x = x[0]  # R2R: [viewpoint, heading, elevation]
+        if isinstance(x, float) and x.is_integer():
+            x = int(x)
+        if isinstance(x, str):
+            if panoids and x in panoids:
+                out.append(int(panoids[x]))
+                continue
+            if _DIGITS.fullmatch(x):
+                out.append(int(x))
+                continue
+            return None, (f"trajectory item {k}, {x!r}, is neither a node id nor a panorama id of this release "
+                          "(use routes/*.jsonl 'nodes' or touchdown/*.json 'route_panoids')")
+        if isinstance(x, bool) or not isinstance(x, int):
+            return None, f"trajectory item {k}, {x!r}, is not a node id (int) or a panorama id (string)"
+        out.append(x)
+    return out, None
+
+
+def validate_predictions(entries: list, records: dict, graph: Graph, *, source: str, unit: str = "entry",
+                         skip: frozenset = frozenset(), mode: str = "relative", no_road: str = "nearest",
+                         limit: int = 5, panoids: dict[str, int] | None = None
+                         ) -> tuple[list[tuple[object, list[int]]], int]:
+    """Check every prediction against ``records`` (id -> record) and the graph; return (record, trajectory) pairs.
+
+    Every problem is collected first; then one ``InputFileError`` names
+    ``source`` and lists the first ``limit`` of them. Ids in ``skip`` (records
+    of the split at levels not asked for) are passed over; their count is returned.
+    ``panoids`` (panorama id -> node) lets a trajectory name panoramas
+    (:func:`trajectory_nodes`).
+    """
+    from . import _navkernels as K
+    from .env import GraphEnv, State
+    from .errors import InputFileError
+
+    problems: list[tuple[int, str]] = []
+    seen: dict[str, str] = {}
+    ok: list[tuple[object, list[int], str]] = []
+    skipped = 0
+    genv = None
+    for i, p in enumerate(entries, 1):
+        loc = f"{unit} {i}"
+        if not isinstance(p, dict):
+            problems.append((i, f"{loc} is not an object"))
+            continue
+        iid = p.get("instr_id", p.get("id"))
+        if not isinstance(iid, (str, int)) or isinstance(iid, bool):
+            problems.append((i, f"{loc} has no 'instr_id'"))
+            continue
+        iid = str(iid)
+        if iid in seen:
+            problems.append((i, f"{loc}: instr_id {iid!r} repeats {seen[iid]}"))
+            continue
+        seen[iid] = loc
+        r = records.get(iid)
+        if r is None:
+            if iid in skip:
+                skipped += 1
+            else:
+                problems.append((i, f"{loc}: instr_id {iid!r} is not a record of this split"))
+            continue
+        start = int(r.nodes[0])
+        if "trajectory" in p:
+            traj, why = trajectory_nodes(p["trajectory"], panoids)
+            if traj is None:
+                problems.append((i, f"{loc} ({iid!r}): {why}"))
+                continue
+        elif "actions" in p:
+            acts = p["actions"]
+            if not isinstance(acts, list) or any(isinstance(a, bool) or not isinstance(a, int) or not 0 <= a <= STOP
+                                                 for a in acts):
+                problems.append((i, f"{loc} ({iid!r}): 'actions' must be a list of actions 0..{STOP}"))
+                continue
+            genv = genv or GraphEnv(graph, mode=mode, no_road=no_road)
+            traj = genv.rollout(State(start, float(r.start_heading) % 360.0), acts)
+        else:
+            problems.append((i, f"{loc} ({iid!r}) needs a 'trajectory' (node ids) or 'actions'"))
+            continue
+        off = [x for x in traj if not 0 <= x < graph.n]
+        if off:
+            problems.append((i, f"{loc} ({iid!r}): node {off[0]} is not in the graph (0..{graph.n - 1})"))
+            continue
+        if traj[0] != start:
+            problems.append((i, f"{loc} ({iid!r}): the trajectory starts at node {traj[0]}, not at the start node {start}"))
+            continue
+        ok.append((r, traj, i, loc))
+    # Every move of every trajectory at once; report each trajectory's first move off the graph.
+    if ok:
+        ptr = np.cumsum([0] + [len(t) for _, t, _, _ in ok])
+        flat = np.fromiter((x for _, t, _, _ in ok for x in t), dtype=np.int64, count=int(ptr[-1]))
+        a, b = flat[:-1], flat[1:]
+        k = K.find_edges(graph.indptr, graph.indices, a, b)
+        bad = (k < 0) & (a != b)
+        bad[ptr[1:-1] - 1] = False  # pairs that straddle two trajectories
+        if bad.any():
+            ep = np.searchsorted(ptr, np.flatnonzero(bad), side="right") - 1
+            first = {}
+            for e, pos in zip(ep.tolist(), np.flatnonzero(bad).tolist()):
+                first.setdefault(e, pos)
+            for e, pos in first.items():
+                r, _, i, loc = ok[e]
+                text = (f"{loc} ({r.id!r}): move {pos - ptr[e] + 1} from node {int(flat[pos])} to node "
+                        f"{int(flat[pos + 1])} is not an edge")
+                problems.append((i, text))
+    if problems:
+        problems.sort(key=lambda x: x[0])
+        more = f"; and {len(problems) - limit:,} more" if len(problems) > limit else ""
+        noun = "problem" if len(problems) == 1 else "problems"
+        msg = f"{source} has {len(problems):,} {noun}: " + "; ".join(t for _, t in problems[:limit]) + more + "."
+        raise InputFileError(msg)
+    return [(r, t) for r, t, _, _ in ok], skipped
+
+
+# --------------------------------------------------------------------------- baselines
+
+
+def oracle_predictions(graph: Graph, records) -> list[dict]:
+    """Return the shortest-path oracle's predictions: an A* path from each start to its goal."""
+    return [{"instr_id": r.id, "trajectory": graph.shortest_path(int(r.nodes[0]), int(r.nodes[-1]))} for r in records]
+
+
+def route_lengths(graph: Graph, routes) -> np.ndarray:
+    """Return the length in metres of each node path (raises ``ValueError`` on a move off the graph)."""
+    if not len(routes):
+        return np.zeros(0)
+    ptr, nodes = _flatten(routes, "route")
+    return _cumsum_within(ptr, _step_lengths(graph, ptr, nodes, "route"))[ptr[1:] - 1]
+
+
+def random_predictions(graph: Graph, records, *, seed: int = 0, extra: float = DEFAULT_EXTRA, repeat: int = 0,
+                       mode: str = "relative", no_road: str = "nearest") -> list[dict]:
+    """Return the seeded random walk's predictions: random moving actions until the budget runs out."""
+    from .env import default_max_actions, random_walk_key, random_walks
+
+    gold_m = route_lengths(graph, [r.nodes for r in records])
+    moves = np.array([max(len(r.nodes) - 1, 1) for r in records])
+    budget = gold_m * (1.0 + extra) * (1.0 + _EPS) + _EPS
+    walks = random_walks(graph, [int(r.nodes[0]) for r in records], [float(r.start_heading) for r in records],
+                         budget, [random_walk_key(seed, r.id, repeat) for r in records], mode=mode, no_road=no_road,
+                         max_actions=default_max_actions(budget, np.maximum(gold_m, 1.0) / moves))
+    return [{"instr_id": r.id, "trajectory": w} for r, w in zip(records, walks)]
+
+
+# --------------------------------------------------------------------------- reports
+
+
+def _level_masks(levels: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+    out = {}
+    for key in wanted:
+        out[key] = np.ones(levels.size, dtype=bool) if key == "all" else levels == int(key)
+    return out
+
+
+def build_report(scores: Scores, levels: np.ndarray, repeats: np.ndarray, *, wanted: tuple[str, ...],
+                 gold_counts: dict[str, int], extra: float, threshold_m: float, sweeps: bool = True) -> dict:
+    """Average the metrics per level (and their spread over repeats), plus the figure's sweeps."""
+    per = scores.at(extra=extra, threshold_m=threshold_m)
+    masks = _level_masks(levels, wanted)
+    n_rep = int(repeats.max()) + 1 if repeats.size else 1
+    out: dict = {"levels": {}}
+    for key, m in masks.items():
+        row = mean_metrics(per, m)
+        row["episodes"] = int(m.sum()) // n_rep
+        # Submitted = scored minus the missing ones scored as failures; missing = the level's records not submitted.
+        row["submitted"] = row["episodes"] - int((m & scores.missing).sum()) // n_rep
+        row["missing"] = max(gold_counts.get(key, 0) - row["submitted"], 0)
+        if n_rep > 1 and m.any():
+            row["repeats"] = n_rep
+            row["sd_over_repeats"] = {k: float(np.std([np.mean(per[k][m & (repeats == j)]) for j in range(n_rep)]))
+                                      for k in ("spl", "ne_m", "steps", "success")}
+        out["levels"][key] = row
+    if sweeps:
+        sw = {"extra": list(SWEEP_EXTRA), "threshold_m": list(SWEEP_THRESHOLD_M), "fixed_extra": extra,
+              "fixed_threshold_m": threshold_m, "by_extra": {}, "by_threshold": {}}
+        at_extra = [scores.at(extra=x, threshold_m=threshold_m) for x in SWEEP_EXTRA]
+        at_thr = [scores.at(extra=extra, threshold_m=t) for t in SWEEP_THRESHOLD_M]
+        for key, m in masks.items():
+            if not m.any():
+                continue
+            for name, runs in (("by_extra", at_extra), ("by_threshold", at_thr)):
+                rows = [mean_metrics(p, m) for p in runs]
+                sw[name][key] = {k: [r[k] for r in rows] for k in ("spl", "ne_m", "steps", "steps_success", "success")}
+        out["sweeps"] = sw
+    return out
+
+
+def format_table(report: dict, *, paper: bool = False) -> str:
+    """Return the report's levels as a fixed-width table (rates in percent), optionally beside the paper's Random."""
+    cols = [("SPL%", "spl", 100, 2), ("NE m", "ne_m", 1, 1), ("steps", "steps", 1, 1), ("SR%", "success", 100, 1),
+            ("TC%", "tc", 100, 1), ("SPD m", "spd_m", 1, 1), ("SED%", "sed", 100, 1), ("nDTW%", "ndtw", 100, 1),
+            ("SDTW%", "sdtw", 100, 1)]
+    head = f"{'level':<6}{'episodes':>9}" + "".join(f"{c[0]:>9}" for c in cols) + f"{'missing':>9}"
+    if paper:
+        head += f"{'paper SPL%':>12}{'paper NE m':>12}{'paper steps':>12}"
+    lines = [head]
+    for key, row in report["levels"].items():
+        line = f"{key:<6}{row['episodes']:>9,}"
+        for _, k, scale, nd in cols:
+            v = row.get(k)
+            line += f"{v * scale:>9.{nd}f}" if v is not None else f"{'-':>9}"
+        line += f"{row.get('missing', 0):>9,}"
+        if paper:
+            ref = PAPER_RANDOM.get(key, {})
+            line += "".join(f"{ref[k] * s:>12.{nd}f}" if k in ref else f"{'-':>12}"
+                            for k, s, nd in (("spl", 100, 2), ("ne_m", 1, 1), ("steps", 1, 1)))
+        lines.append(line)
+    miss = report.get("missing") or {}
+    if miss.get("scored_as") == "failure" and miss.get("count"):
+        lines.append(f"missing: {miss['count']:,} episodes without a prediction are scored as failures "
+                     "(SR 0, SPL 0, NE = start-to-goal distance); --only-submitted scores only the submitted ones")
+    elif miss.get("scored_as") is None and "count" in miss:
+        lines.append(f"only submitted episodes are scored (--only-submitted): {miss['count']:,} episodes without a "
+                     "prediction are left out of these means")
+    return "\n".join(lines)
+
+
+def plot_sweeps(sweeps: dict, path: str | Path, *, title: str = "") -> Path:
+    """Draw the paper's figure: SPL, navigation error and steps against extra length and against the threshold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._io import atomic_path
+
+    colours = {"1": "#2e64c0", "2": "#27ae60", "3": "#e67e22", "4": "#c0392b", "all": "#222222"}
+    rows = [("spl", "SPL (%)", 100.0), ("ne_m", "navigation error (m)", 1.0), ("steps", "total steps", 1.0)]
+    fig, axes = plt.subplots(3, 2, figsize=(9, 9.5), dpi=100, sharex="col")
+    xs = {"by_extra": np.asarray(sweeps["extra"]) * 100.0, "by_threshold": np.asarray(sweeps["threshold_m"])}
+    for c, name in enumerate(("by_extra", "by_threshold")):
+        for r, (key, label, scale) in enumerate(rows):
+            ax = axes[r, c]
+            for level, series in sweeps[name].items():
+                y = np.array([np.nan if v is None else v * scale for v in series[key]])
+                lab = "All" if level == "all" else f"{level} landmark{'s' if level != '1' else ''}"
+                ax.plot(xs[name], y, marker="o", markersize=3, linewidth=2 if level == "all" else 1.3,
+                        color=colours.get(level, "grey"), label=lab)
+                if key == "steps":
+                    ys = np.array([np.nan if v is None else v for v in series["steps_success"]])
+                    ax.plot(xs[name], ys, linestyle="--", linewidth=0.9, color=colours.get(level, "grey"))
+            ax.grid(True, alpha=0.3)
+            if c == 0:
+                ax.set_ylabel(label)
+            if r == 0:
+                fixed = (f"threshold {sweeps['fixed_threshold_m']:g} m" if name == "by_extra"
+                         else f"extra length {sweeps['fixed_extra'] * 100:g}%")
+                ax.set_title(("Trajectory length" if name == "by_extra" else "Destination threshold") + f" ({fixed})")
+        axes[2, c].set_xlabel("extra trajectory length (%)" if name == "by_extra" else "destination threshold (m)")
+    axes[0, 0].legend(frameon=False, fontsize=8)
+    fig.text(0.99, 0.005, "total steps: solid over all episodes, dashed over successful ones", ha="right",
+             va="bottom", fontsize=7, color="#555555")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.015, 1, 1))
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
+def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = LEVEL_KEYS,
+                     predictions: str | Path | None = None, baseline: str | None = None, seed: int = 0,
+                     repeats: int = 1, extra: float = DEFAULT_EXTRA, threshold_m: float = DEFAULT_THRESHOLD_M,
+                     mode: str = "relative", no_road: str = "nearest", graph: Graph | None = None,
+                     sweeps: bool = True, only_submitted: bool = False) -> dict:
+    """Score a predictions file (or a baseline) on ``split`` of a release; return the report.
+
+    Records of the split (at the levels asked for) without a prediction are
+    scored as failures (see :class:`Scores`), unless ``only_submitted``.
+    ``report["per_episode"]`` lists every scored episode.
+    """
+    from .errors import ConfigError
+    from .release import Release, load_release
+
+    bad = [k for k in levels if k not in LEVEL_KEYS]
+    if bad or not levels or split not in SPLIT_CHOICES:
+        msg = f"levels must be some of {LEVEL_KEYS} and split one of {SPLIT_CHOICES}, got {tuple(levels)!r} and {split!r}."
+        raise ConfigError(msg)
+    rel = release if isinstance(release, Release) else load_release(release)
+    graph = graph if graph is not None else Graph.read(rel.root)
+    splits = ("train", "val", "test") if split == "all" else (split,)
+    want_levels = tuple(k for k in levels if k != "all") or ("1", "2", "3", "4")
+    by_level = {k: [r for s in splits for r in rel.records(s, int(k))] for k in ("1", "2", "3", "4")}
+    records = {r.id: r for k in want_levels for r in by_level[k]}
+    others = frozenset(r.id for k, rs in by_level.items() if k not in want_levels for r in rs)
+    gold_counts = {k: len(by_level[k]) for k in want_levels}
+    gold_counts["all"] = len(records)
+    if (predictions is None) == (baseline is None):
+        msg = "Give either predictions or a baseline ('random' or 'oracle'), not both or neither."
+        raise ConfigError(msg)
+    if repeats < 1 or (repeats > 1 and baseline != "random"):
+        msg = f"repeats must be 1, or more for the random baseline only; got {repeats!r}."
+        raise ConfigError(msg)
+    pairs, rep, skipped, absent = [], [], 0, []
+    if baseline is not None:
+        recs = list(records.values())
+        for j in range(repeats):
+            if baseline == "oracle":
+                entries = oracle_predictions(graph, recs)
+            elif baseline == "random":
+                # Walk with the largest budget the figure needs: a walk stopped at a smaller budget is a prefix of it.
+                entries = random_predictions(graph, recs, seed=seed, extra=max(extra, max(SWEEP_EXTRA)), repeat=j,
+                                             mode=mode, no_road=no_road)
+            else:
+                msg = f"baseline must be 'random' or 'oracle', got {baseline!r}."
+                raise ConfigError(msg)
+            pairs += [(records[e["instr_id"]], e["trajectory"]) for e in entries]
+            rep += [j] * len(entries)
+        source = f"baseline {baseline}" + (f" (seed {seed}" + (f", {repeats} repeats)" if repeats > 1 else ")")
+                                            if baseline == "random" else "")
+    else:
+        from .errors import InputFileError
+        from .release import panoid_nodes
+
+        entries, unit = read_predictions(predictions)
+        pairs, skipped = validate_predictions(entries, records, graph, source=repr(str(predictions)), unit=unit,
+                                              skip=others, mode=mode, no_road=no_road, panoids=panoid_nodes(rel.root))
+        given = {r.id for r, _ in pairs}
+        absent = [r for r in records.values() if r.id not in given]
+        if only_submitted and not pairs:
+            msg = (f"{str(predictions)!r} holds no prediction for a record of the {split} split at levels "
+                   f"{', '.join(levels)}; nothing to score (drop --only-submitted to score all as failures).")
+            raise InputFileError(msg)
+        if not only_submitted:  # a missing episode stays at its start and scores as a failure
+            pairs += [(r, [int(r.nodes[0])]) for r in absent]
+        rep = [0] * len(pairs)
+        source = str(predictions)
+    missing = np.zeros(len(pairs), dtype=bool)
+    if absent and not only_submitted:
+        missing[len(pairs) - len(absent):] = True
+    scores = Scores(graph, [[int(x) for x in r.nodes] for r, _ in pairs], [t for _, t in pairs], missing=missing)
+    report = build_report(scores, np.array([r.level for r, _ in pairs], dtype=np.int64), np.array(rep, dtype=np.int64),
+                          wanted=tuple(levels), gold_counts=gold_counts, extra=extra, threshold_m=threshold_m,
+                          sweeps=sweeps)
+    report["per_episode"] = per_episode(scores, pairs, rep, extra=extra, threshold_m=threshold_m,
+                                        with_repeat=repeats > 1)
+    report["missing"] = {"count": len(absent), "scored_as": None if only_submitted else "failure",
+                         "rule": ("left out (--only-submitted)" if only_submitted else
+                                  "scored as failures: SR, SPL, TC, SED, nDTW, SDTW 0; NE, SPD = the start's distance "
+                                  "to the goal; 0 steps")}
+    report = {"release": str(rel.root), "split": split, "predictions": source, "skipped_other_levels": skipped,
+              "settings": {"extra": extra, "threshold_m": threshold_m, "mode": mode, "no_road": no_road,
+                           "seed": seed if baseline == "random" else None, "repeats": repeats},
+              "definitions": {"ne_m": "straight-line (great-circle) metres; ne_graph_m and spd_m along the graph",
+                              "budget": "trajectories are cut to their longest prefix within gold length x (1 + extra)",
+                              "rates": "fractions (spl, success, tc, sed, ndtw, sdtw, truncated)",
+                              "steps": "moves made, all episodes; steps_success over successful episodes"},
+              **report}
+    if baseline == "random":
+        report["paper_random"] = PAPER_RANDOM
+    return report
+
+
+def _json_number(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def per_episode(scores: Scores, pairs, repeats, *, extra: float | None, threshold_m: float,
+                with_repeat: bool = False) -> list[dict]:
+    """Return one row per scored episode: ``id``, ``level``, ``submitted``, ``success`` and its ``metrics``."""
+    per = scores.at(extra=extra, threshold_m=threshold_m)
+    cols = {k: per[k].tolist() for k in METRICS}
+    out = []
+    for e, ((r, _), j) in enumerate(zip(pairs, repeats)):
+        m = {k: _json_number(cols[k][e]) for k in METRICS}
+        m["steps"] = int(m["steps"])
+        m["truncated"] = bool(m["truncated"])
+        row = {"id": r.id, "level": int(r.level), "submitted": not bool(scores.missing[e]),
+               "success": bool(cols["success"][e] > 0), "metrics": m}
+        if with_repeat:
+            row["repeat"] = int(j)
+        out.append(row)
+    return out
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--release", type=Path, required=True, help="release folder (data/<region>/release/<version>)")
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--predictions", type=Path, help='R2R-style JSON list (or JSONL) of {"instr_id", "trajectory"}')
+    src.add_argument("--baseline", choices=["random", "oracle"], help="score a baseline instead of a file")
+    parser.add_argument("--split", default="test", choices=SPLIT_CHOICES, help="split to score (default test)")
+    parser.add_argument("--level", default=None, choices=LEVEL_KEYS,
+                        help="difficulty level (landmarks); default: each of 1-4 and All")
+    parser.add_argument("--extra", type=float, default=DEFAULT_EXTRA,
+                        help="extra trajectory length allowed over the ground truth (default 0.3 = 30%%)")
+    parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_M,
+                        help="destination threshold for success, metres (default 100)")
+    parser.add_argument("--mode", default="relative", choices=MODES,
+                        help="action directions for 'actions' and the random walk (default relative)")
+    parser.add_argument("--no-road", default="nearest", choices=NO_ROAD,
+                        help="when no road lies in an action's sector: take the nearest road, or stay")
+    parser.add_argument("--seed", type=int, default=0, help="random baseline seed (default 0)")
+    parser.add_argument("--repeats", type=int, default=1, help="random baseline: walks per episode, averaged")
+    parser.add_argument("--only-submitted", action="store_true",
+                        help="score only the episodes the predictions give (default: a missing one is a failure)")
+    parser.add_argument("--out", type=Path, default=None, help="write the metrics as JSON here (with per-episode results)")
+    parser.add_argument("--plots", type=Path, default=None,
+                        help="folder for the figure (default: beside --out as <out>.png)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from . import _io
+    from .errors import ConfigError
+
+    problems = []
+    if not args.extra >= 0:
+        problems.append(f"--extra must be >= 0 (0.3 = 30% longer than the ground truth), got {args.extra!r}")
+    if not args.threshold > 0:
+        problems.append(f"--threshold must be a positive number of metres, got {args.threshold!r}")
+    if problems:
+        msg = "Evaluation settings: " + "; ".join(problems) + "."
+        raise ConfigError(msg)
+    levels = LEVEL_KEYS if args.level is None else (args.level,)
+    report = evaluate_release(args.release, split=args.split, levels=levels, predictions=args.predictions,
+                              baseline=args.baseline, seed=args.seed, repeats=args.repeats, extra=args.extra,
+                              threshold_m=args.threshold, mode=args.mode, no_road=args.no_road,
+                              only_submitted=args.only_submitted)
+    print(f"{report['predictions']} on {args.split} of {report['release']}: budget +{args.extra * 100:g}%, "
+          f"threshold {args.threshold:g} m, {args.mode} actions")
+    print(format_table(report, paper=args.baseline == "random"))
+    if args.out:
+        _io.write_json(args.out, report)
+    figure = None
+    if args.plots or args.out:
+        figure = (args.plots / "evaluate.png") if args.plots else args.out.with_suffix(".png")
+        plot_sweeps(report["sweeps"], figure, title=f"{report['predictions']}, {args.split} split")
+    lv = report["levels"]
+    allrow = lv.get("all") or next(iter(lv.values()))
+    log.info("Scored %s episodes (%s missing, %s; %s at other levels skipped): SPL %.2f%%, NE %s m, SR %.1f%%%s",
+             f"{allrow['episodes']:,}", f"{allrow['missing']:,}",
+             "left out" if args.only_submitted else "scored as failures", f"{report['skipped_other_levels']:,}",
+             100 * (allrow["spl"] or 0.0), f"{allrow['ne_m'] or 0.0:,.1f}", 100 * (allrow["success"] or 0.0),
+             f"; wrote {args.out}" + (f" and {figure}" if figure else "") if args.out else
+             (f"; wrote {figure}" if figure else ""))
+    return 0
