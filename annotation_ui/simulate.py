@@ -63,7 +63,7 @@ from urllib.parse import quote, urlencode, urlsplit
 import numpy as np
 import pandas as pd
 
-from pipeline._geo import LocalProjection, angle_diff_deg, bearing_deg, haversine_m
+from navigation._geo import LocalProjection, angle_diff_deg, bearing_deg, haversine_m
 
 log = logging.getLogger(__name__)
 

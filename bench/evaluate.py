@@ -42,7 +42,7 @@ import pandas as pd
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pipeline import env, evaluate  # noqa: E402
-from pipeline._geo import LocalProjection  # noqa: E402
+from navigation._geo import LocalProjection  # noqa: E402
 
 
 def grid_city(n: int = 209, spacing_m: float = 20.0) -> env.Graph:
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     t = time.perf_counter()
-    import pipeline._navkernels  # noqa: F401
+    import navigation._navkernels  # noqa: F401
 
     g = grid_city(args.side)
     levels, golds, preds = episodes(g, 8, args.side, args.seed)

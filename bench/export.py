@@ -75,7 +75,7 @@ def synthesize_region(
     from shapely.geometry import Point, box
 
     from pipeline import _io
-    from pipeline._geo import LocalProjection, bearing_deg
+    from navigation._geo import LocalProjection, bearing_deg
 
     root = Path(region_dir)
     rng = np.random.default_rng(seed)

@@ -41,7 +41,7 @@ def _matplotlib_renderer():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.memory import MemoryStyle, path_extent_m, scale_for_extent
+    from navigation.memory import MemoryStyle, path_extent_m, scale_for_extent
 
     style = MemoryStyle()
     fig = plt.figure(figsize=(2, 2), dpi=100)

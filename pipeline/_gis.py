@@ -138,7 +138,7 @@ def routes_frame(records: list[dict], subroutes: list[dict]):
     import pandas as pd
     import shapely
 
-    from ._geo import haversine_m
+    from navigation._geo import haversine_m
 
     items = [*records, *subroutes]
     parts = [np.asarray(r["coordinates"], dtype=float).reshape(-1, 2) for r in items]

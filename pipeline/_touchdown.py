@@ -129,7 +129,7 @@ class TouchdownGraph:
     def build(cls, nodes, edges, panos) -> TouchdownGraph:
         """Build from the graph stage's nodes/edges and the panorama index (``node_id, pano_id, heading_deg``)."""
         from ._errors import InputFileError
-        from ._geo import bearing_deg
+        from navigation._geo import bearing_deg
         from .export import node_panoids
 
         nodes = nodes.sort_values("node_id")

@@ -258,7 +258,7 @@ def select_descriptions(inputs: Inputs, *, allow_unreviewed: bool) -> tuple[list
 def build_record(d: dict, *, route: dict, seq: dict, lm: dict, coords: np.ndarray, split: str, region: str,
                  key: bytes, providers: list[str], images_included: bool) -> dict:
     """Assemble one release route record from its inputs."""
-    from .env import actions_for_path
+    from navigation.env import actions_for_path
 
     nodes = [int(x) for x in route["nodes"]]
     latlon = coords[np.asarray(nodes)]
@@ -315,7 +315,7 @@ def _route_memory(job: tuple[str, list[list[float]], list[list[int]], bool]) -> 
 
     A pure function of the route, so it runs in a worker process unchanged.
     """
-    from . import memory
+    from navigation import memory
 
     rid, coordinates, sub_routes, steps = job
     coords = np.asarray(coordinates)
@@ -391,7 +391,7 @@ def link_pois(pois_path: Path, nodes, edges) -> "object":
     import shapely
     from scipy.spatial import cKDTree
 
-    from ._geo import LocalProjection
+    from navigation._geo import LocalProjection
 
     table = pq.read_table(pois_path)
     df = table.drop([c for c in table.column_names if c == "geometry"]).to_pandas()
@@ -863,7 +863,7 @@ def _export_release(
         assign = splits.split_routes(route_ids, seed=cfg.seed, fractions=cfg.fractions)
         split_info = {"mode": "random", "seed": cfg.seed, "fractions": list(cfg.fractions)}
     elif cfg.split == "unseen":
-        from ._geo import LocalProjection
+        from navigation._geo import LocalProjection
 
         proj = LocalProjection(float(coords[:, 0].mean()), float(coords[:, 1].mean()))
         xy = np.column_stack(proj.to_xy(coords[:, 0], coords[:, 1]))

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from ._errors import EmptyRegionError, InputFileError
-from ._geo import bearing_deg, haversine_m
+from navigation._geo import bearing_deg, haversine_m
 from ._io import atomic_path, write_json, write_parquet
 from .config import NetworkConfig
 from .osm import OSMExtract
@@ -297,7 +297,7 @@ def plot_graph(g: CityGraph, path: str | Path, *, buildings=None, pois=None, rou
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
-    from ._geo import LocalProjection
+    from navigation._geo import LocalProjection
 
     nodes = g.nodes
     proj = LocalProjection(nodes["lat"].mean(), nodes["lon"].mean())

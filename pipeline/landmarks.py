@@ -372,7 +372,7 @@ def plot_landmarks(rec: dict[str, Any], *, nodes: pd.DataFrame, edges: pd.DataFr
     from matplotlib.collections import LineCollection
     from PIL import Image
 
-    from ._geo import LocalProjection
+    from navigation._geo import LocalProjection
     from ._io import atomic_path
 
     by_id = nodes.set_index("node_id")

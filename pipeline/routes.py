@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ._errors import ConfigError, GraphTooSmallError
-from ._geo import EARTH_RADIUS_M, LocalProjection
+from navigation._geo import EARTH_RADIUS_M, LocalProjection
 from ._io import write_jsonl
 from .config import RoutesConfig
 from .graph import CityGraph
@@ -36,7 +36,7 @@ class Router:
     """
 
     def __init__(self, graph: CityGraph):
-        from ._astar import astar  # numba compiles (and caches) on first use
+        from navigation._astar import astar  # numba compiles (and caches) on first use
 
         self._astar = astar
         self.indptr, self.indices, self.weights = graph.csr()

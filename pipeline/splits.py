@@ -238,7 +238,7 @@ def difficulty_subroutes(record: dict, *, levels=(1, 2, 3)) -> list[dict]:
     instruction assembled from just those segments, memory images and action
     targets (stop at its own end). Ids are ``<instruction_id>/L<k>-<j>``.
     """
-    from .env import STOP
+    from navigation.env import STOP
 
     segs = record["segments"]
     bounds = record["sub_routes"]  # [[start_pos, end_pos]] per segment, inclusive

@@ -84,7 +84,7 @@ def _near_route_keys(node_ids: np.ndarray, sequences: list[dict], gap: int) -> n
 
 def _admissible(i, j, node, lat, lon, near_keys, cfg: PairsConfig) -> tuple[np.ndarray, dict]:
     """Return a mask of admissible pairs (i, j) and counts of each rejection reason."""
-    from pipeline._geo import haversine_m
+    from navigation._geo import haversine_m
 
     k = int(node.max()) + 1
     ni, nj = node[i], node[j]
@@ -143,7 +143,7 @@ def _sample_region(index, sequences, n_pairs: int, cfg: PairsConfig, rng: np.ran
 
 def pois_in_view(index, pois_lat, pois_lon, *, radius_m: float, fov_deg: float, chunk: int = 512) -> np.ndarray:
     """Count the POIs within ``radius_m`` of each image and inside its field of view (``heading_deg`` +- fov/2)."""
-    from pipeline._geo import angle_diff_deg, bearing_deg, haversine_m
+    from navigation._geo import angle_diff_deg, bearing_deg, haversine_m
 
     lat = index["lat"].to_numpy(float)
     lon = index["lon"].to_numpy(float)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .._errors import InputFileError
-from .._geo import LocalProjection, haversine_m
+from navigation._geo import LocalProjection, haversine_m
 from .base import PanoRequest, PanoResult, PanosConfig
 
 REQUIRED = ("file", "lat", "lon", "heading")

@@ -20,7 +20,7 @@ import math
 from typing import Any
 
 from .._errors import ProviderError
-from .._geo import EARTH_RADIUS_M, haversine_m
+from navigation._geo import EARTH_RADIUS_M, haversine_m
 from ._http import HttpClient, HttpFailure, HttpSettings, RawCache, scrub, secret_from_env
 from .base import PanoRequest, PanoResult, PanosConfig
 

@@ -50,7 +50,7 @@ import numpy as np
 import pandas as pd
 
 from .._errors import InputFileError
-from .._geo import LocalProjection
+from navigation._geo import LocalProjection
 from .base import PanoRequest, PanoResult
 
 log = logging.getLogger(__name__)
@@ -1368,7 +1368,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from PIL import Image
 
-    from .projection import four_views
+    from navigation.projection import four_views
 
     ap = argparse.ArgumentParser(prog="python -m pipeline.panoramas.render", description=main.__doc__)
     ap.add_argument("--graph", required=True, help="the graph stage's folder (buildings.parquet, nodes.parquet, ...)")

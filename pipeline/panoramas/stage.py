@@ -643,8 +643,8 @@ def process_job(ctx: _Context, job: NodeJob) -> dict:
         rec = {"kind": "node", "fp": ctx.fp, "node_id": job.node_id, "status": status, "reason": _scrubbed(reason)}
         return {"node_id": job.node_id, "status": status, "reason": rec["reason"], "records": [rec]}
 
-    from .._geo import haversine_m
-    from .projection import four_views, roll_to_heading
+    from navigation._geo import haversine_m
+    from navigation.projection import four_views, roll_to_heading
 
     records = []
     pano_lat = job.lat if result.pano_lat is None else float(result.pano_lat)
