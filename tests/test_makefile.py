@@ -67,7 +67,8 @@ def proj(template, tmp_path) -> Path:
 
 def make(proj: Path, *args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     full_env = {k: v for k, v in os.environ.items()
-                if k not in {"PROVIDER", "CROWD", "ALLOW_UNREVIEWED", "RELEASE_URL", "VERSION", "MAKEFLAGS", "MFLAGS"}}
+                if k not in {"PROVIDER", "CROWD", "ALLOW_UNREVIEWED", "RELEASE_URL", "VERSION", "MAKEFLAGS", "MFLAGS",
+                          "MAKELEVEL"}}  # under `make test` the suite runs inside make: MAKELEVEL says make[1]
     full_env.update(env or {}, LC_ALL="C")
     return subprocess.run(["make", "--no-print-directory", f"REGION={REGION}", *args], check=False, cwd=proj,
                           capture_output=True, text=True, env=full_env, timeout=120)
