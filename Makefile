@@ -102,7 +102,7 @@ PROJECT_PY := $(wildcard $(foreach p,$(PKGS),$(p)/*.py $(p)/*/*.py $(p)/*/*/*.py
 STAGE_MODULES := osm=pipeline.osm graph=pipeline.graph routes=pipeline.routes \
 	panos=pipeline.panoramas.stage pairs=ranking.pairs simulate_rank=ranking.simulate \
 	ranker=ranking.train landmarks=pipeline.landmarks simulate_crowd=annotation_ui.simulate \
-	app=annotation_ui.__main__ curate=pipeline.curate export=pipeline.export evaluate=pipeline.evaluate
+	app=annotation_ui.__main__ curate=pipeline.curate export=pipeline.export evaluate=navigation.evaluate
 $(DEPS_MK): $(PROJECT_PY) Makefile
 	@mkdir -p $(@D)
 	@$(DEPS_PY) pipeline/_deps.py $(STAGE_MODULES) > $@.tmp && mv -f $@.tmp $@

@@ -19,7 +19,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from pipeline._io import write_json, write_jsonl
+from core.io import write_json, write_jsonl
 
 from .models import Assignment, Item, Submission, Worker
 

@@ -318,7 +318,7 @@ def step(aid: str):
     graph = _graph(a.item.region)
     move = graph.step(walk.node, walk.heading, action)
     if walk.walked_m + move.length_m > walk.budget_m + 1e-6:
-        # As in pipeline.env: a move past the budget is not made; the walk ends where it is.
+        # As in navigation.env: a move past the budget is not made; the walk ends where it is.
         return _finish(a, walk, "budget", client_ts=client_ts, refused=action)
     now = utcnow()
     start = a.served_at or a.leased_at or now

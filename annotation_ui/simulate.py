@@ -63,7 +63,7 @@ from urllib.parse import quote, urlencode, urlsplit
 import numpy as np
 import pandas as pd
 
-from navigation._geo import LocalProjection, angle_diff_deg, bearing_deg, haversine_m
+from core.geo import LocalProjection, angle_diff_deg, bearing_deg, haversine_m
 
 log = logging.getLogger(__name__)
 
@@ -1196,7 +1196,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline._io import read_jsonl, write_jsonl
+    from core.io import read_jsonl, write_jsonl
     from pipeline.config import DATA_DIR
 
     p = argparse.ArgumentParser(prog="python -m annotation_ui.simulate", description=__doc__.splitlines()[0])

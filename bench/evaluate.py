@@ -6,10 +6,10 @@ Input, generated in memory: a grid city of the paper's size (209 x 209 =
 43,681 nodes, 20 m spacing, both directions: 173,888 edges) and episodes of
 the paper's difficulty mix (levels 1-4 in the release's proportions 4:3:2:1,
 10 A* moves per landmark, so 40 for a full route, Table 1). Predictions are
-the random walk with the paper's +30% budget (``pipeline.env.random_walks``),
+the random walk with the paper's +30% budget (``navigation.env.random_walks``),
 the harder case for the scorer since walks wander.
 
-* **ours**: ``pipeline.evaluate.Scores`` (one early-stopped Dijkstra per
+* **ours**: ``navigation.evaluate.Scores`` (one early-stopped Dijkstra per
   distinct goal, numba DTW and Levenshtein over every prefix), then the metrics
   at +30% / 100 m, then the figure's 20 sweep points.
 * **plain Python**: the scorer this replaced, re-created here: per episode,
@@ -41,8 +41,8 @@ import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pipeline import env, evaluate  # noqa: E402
-from navigation._geo import LocalProjection  # noqa: E402
+from navigation import env, evaluate  # noqa: E402
+from core.geo import LocalProjection  # noqa: E402
 
 
 def grid_city(n: int = 209, spacing_m: float = 20.0) -> env.Graph:
@@ -103,7 +103,7 @@ def _lev(a, b) -> int:
 
 
 class PlainScorer:
-    """The scorer ``pipeline.evaluate`` had before: scipy per episode, Python loops."""
+    """The scorer ``navigation.evaluate`` had before: scipy per episode, Python loops."""
 
     def __init__(self, g: env.Graph):
         import scipy.sparse as sp

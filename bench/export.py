@@ -74,8 +74,8 @@ def synthesize_region(
     import pandas as pd
     from shapely.geometry import Point, box
 
-    from pipeline import _io
-    from navigation._geo import LocalProjection, bearing_deg
+    from core import io as _io
+    from core.geo import LocalProjection, bearing_deg
 
     root = Path(region_dir)
     rng = np.random.default_rng(seed)
@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     streets, names = curate.region_names(region_dir / "graph")
     protected = protected_vocabulary(names)
-    from pipeline import _io
+    from core import io as _io
 
     records = _io.read_jsonl(region_dir / "crowd" / "descriptions.jsonl")
     cur = curate.curate_descriptions(records, streets=streets, protected=protected,

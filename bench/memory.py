@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
-    from pipeline import memory
+    from navigation import memory
 
     paths = _paths(args.n, args.nodes)
     memory.render_memory(paths[0])  # warm-up imports

@@ -15,7 +15,7 @@ boto3 or OSM tooling). Modules:
 - :mod:`navigation.memory`, :mod:`navigation.projection`: the memory image and
   the panorama views of an observation; ``_navkernels``, ``_astar``: numba kernels.
 
-The old names (``pipeline.env``, ``pipeline.evaluate``, ``pipeline.release``,
+The old names (``navigation.env``, ``navigation.evaluate``, ``navigation.release``,
 ``python -m pipeline evaluate``) still work: they are these modules.
 Importing this package is cheap: it imports no submodule.
 """

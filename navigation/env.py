@@ -67,7 +67,7 @@ def action_from_bearing(bearing_deg) -> np.ndarray | int:
 
 def actions_for_path(lat, lon) -> list[int]:
     """Ground-truth absolute actions along a node path: the bin of the bearing to the next node, then stop."""
-    from ._geo import bearing_deg
+    from core.geo import bearing_deg
 
     lat = np.asarray(lat, dtype=float)
     lon = np.asarray(lon, dtype=float)
@@ -112,7 +112,7 @@ class Graph:
     """
 
     def __init__(self, nodes: pd.DataFrame, edges: pd.DataFrame):
-        from ._geo import bearing_deg
+        from core.geo import bearing_deg
 
         nodes = nodes.sort_values("node_id")
         ids = nodes["node_id"].to_numpy(dtype=np.int64)
@@ -203,7 +203,7 @@ class Graph:
 
     def dist_m(self, a, b) -> np.ndarray:
         """Return the great-circle distance in metres between nodes ``a`` and ``b`` (arrays broadcast)."""
-        from ._geo import haversine_m
+        from core.geo import haversine_m
 
         a, b = np.asarray(a), np.asarray(b)
         return haversine_m(self.lat[a], self.lon[a], self.lat[b], self.lon[b])

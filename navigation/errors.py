@@ -1,19 +1,11 @@
-"""Exception classes for the navigation side (reading a release, moving, scoring).
+"""The exception classes the navigation side raises (the shared ones of :mod:`core.errors`).
 
-Each subclasses the nearest built-in so callers can catch broadly. ``pipeline._errors``
-re-exports these very classes (``PipelineError`` is :class:`NavigationError`), so an
-``except InputFileError`` in the pipeline catches what the release reader raises,
-and the CLIs turn any of them into one line on stderr and exit status 2.
+``NavigationError`` is :class:`core.errors.Talk2NavError`, the base of every
+error a user can fix, so ``except NavigationError`` catches a bad release, a bad
+trajectory file and a bad setting alike.
 """
 
+from core.errors import ConfigError, InputFileError
+from core.errors import Talk2NavError as NavigationError
 
-class NavigationError(Exception):
-    """Base class for errors a user can fix (bad input, bad settings)."""
-
-
-class ConfigError(NavigationError, ValueError):
-    """A setting (config field or command-line option) is missing or invalid."""
-
-
-class InputFileError(NavigationError, ValueError):
-    """An input file is missing, empty, corrupt or in an unknown format."""
+__all__ = ["ConfigError", "InputFileError", "NavigationError"]

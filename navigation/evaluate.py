@@ -276,7 +276,7 @@ def evaluate(graph: Graph, episodes, *, threshold_m: float = DEFAULT_THRESHOLD_M
 
 def read_predictions(path: str | Path) -> tuple[list, str]:
     """Read a predictions file: a JSON list (R2R) or JSON lines; return the entries and how to name one."""
-    from . import _io
+    from core import io as _io
     from .errors import InputFileError
 
     path = Path(path)
@@ -542,7 +542,7 @@ def plot_sweeps(sweeps: dict, path: str | Path, *, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ._io import atomic_path
+    from core.io import atomic_path
 
     colours = {"1": "#2e64c0", "2": "#27ae60", "3": "#e67e22", "4": "#c0392b", "all": "#222222"}
     rows = [("spl", "SPL (%)", 100.0), ("ne_m", "navigation error (m)", 1.0), ("steps", "total steps", 1.0)]
@@ -725,7 +725,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import _io
+    from core import io as _io
     from .errors import ConfigError
 
     problems = []

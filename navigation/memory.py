@@ -131,7 +131,7 @@ def path_extent_m(xy_m: np.ndarray) -> float:
 
 def xy_from_latlon(lat, lon) -> np.ndarray:
     """Project a path to local metres (x east, y north) relative to its first point."""
-    from ._geo import LocalProjection
+    from core.geo import LocalProjection
 
     lat = np.asarray(lat, dtype=float)
     lon = np.asarray(lon, dtype=float)
@@ -218,7 +218,7 @@ def encode_png(image: np.ndarray, *, level: int = 1) -> bytes:
 
 def write_memory_png(path: str | Path, memory: MemoryImage) -> None:
     """Write a memory image atomically as a palette PNG."""
-    from ._io import write_bytes
+    from core.io import write_bytes
 
     write_bytes(path, memory.png_bytes())
 

@@ -15,7 +15,7 @@ Reading records needs numpy and pyarrow only. :class:`NavigationDataset` and
 :func:`collate_routes` live in :mod:`navigation.dataset`, which imports torch;
 they are importable from here too, and torch is imported only when one of
 them is first asked for, so ``import navigation.release`` works without torch.
-(``pipeline.release`` is the old name of this module and still works.)
+(``navigation.release`` is the old name of this module and still works.)
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import importlib
 import logging
 import sys
 
-from ._errors import PipelineError
+from core.errors import Talk2NavError
 
 #: (stage, module, one-line help), in the order data flows through them.
 STAGES: list[tuple[str, str, str]] = [
@@ -27,7 +27,7 @@ STAGES: list[tuple[str, str, str]] = [
     ("landmarks", "pipeline.landmarks", "choose 3 landmarks per route with the submodular objective"),
     ("curate", "pipeline.curate", "clean and spell-check descriptions, flag guideline breaches"),
     ("export", "pipeline.export", "write the versioned dataset release"),
-    ("evaluate", "pipeline.evaluate", "score navigation predictions or a baseline: SPL, NE, steps, SR, TC, SPD, SED, nDTW, SDTW"),
+    ("evaluate", "navigation.evaluate", "score navigation predictions or a baseline: SPL, NE, steps, SR, TC, SPD, SED, nDTW, SDTW"),
 ]
 
 #: Older stage names that still work.
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     mod = importlib.import_module(args._module)
     try:
         rc = mod.run(args)
-    except PipelineError as e:
+    except Talk2NavError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

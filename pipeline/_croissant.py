@@ -94,7 +94,7 @@ _ORDER = {"bool": 0, "int": 1, "float": 2, "str": 3}
 
 
 def _sha256(path: Path) -> str:
-    from ._io import sha256_file
+    from core.io import sha256_file
 
     return sha256_file(path)
 

@@ -55,7 +55,7 @@ def edges_frame(edges, nodes):
     """Graph edges as two-point LineStrings from node ``u`` to node ``v``, every column kept."""
     import shapely
 
-    from ._errors import InputFileError
+    from core.errors import InputFileError
 
     ids = nodes["node_id"].to_numpy(np.int64)
     order = np.argsort(ids, kind="stable")
@@ -86,7 +86,7 @@ def read_geoparquet(path: Path, what: str):
     """Read a GeoParquet file of the graph stage in EPSG:4326; a file without geometry or CRS is one clear error."""
     import geopandas as gpd
 
-    from ._errors import InputFileError
+    from core.errors import InputFileError
 
     hint = "build the graph again (`python -m pipeline graph`), which writes GeoParquet in EPSG:4326"
     try:
@@ -104,7 +104,7 @@ def check_geoparquet(path: Path, what: str) -> None:
     """Raise one clear error unless ``path`` has a WKB ``geometry`` column (what :func:`export.link_pois` reads)."""
     import pyarrow.parquet as pq
 
-    from ._errors import InputFileError
+    from core.errors import InputFileError
 
     try:
         names = pq.read_schema(path).names
@@ -119,7 +119,7 @@ def check_geoparquet(path: Path, what: str) -> None:
 
 def write_geoparquet(path: Path, gdf) -> None:
     """Write GeoParquet 1.1 (WKB, EPSG:4326, zstd) atomically."""
-    from ._io import atomic_path
+    from core.io import atomic_path
 
     with atomic_path(path) as tmp:
         gdf.to_parquet(tmp, index=False, compression="zstd", schema_version=GEOPARQUET_VERSION)
@@ -138,7 +138,7 @@ def routes_frame(records: list[dict], subroutes: list[dict]):
     import pandas as pd
     import shapely
 
-    from navigation._geo import haversine_m
+    from core.geo import haversine_m
 
     items = [*records, *subroutes]
     parts = [np.asarray(r["coordinates"], dtype=float).reshape(-1, 2) for r in items]
@@ -237,13 +237,13 @@ def gis_engine() -> str:
     """``pyogrio`` when installed, else ``fiona``; neither is one clear error."""
     import importlib.util
 
-    from ._errors import PipelineError
+    from core.errors import Talk2NavError
 
     for name in ("pyogrio", "fiona"):
         if importlib.util.find_spec(name) is not None:
             return name
     msg = "Writing map.gpkg needs pyogrio (or fiona): `pip install pyogrio`."
-    raise PipelineError(msg)
+    raise Talk2NavError(msg)
 
 
 def write_map(path: Path, layers: dict) -> dict[str, int]:
@@ -252,7 +252,7 @@ def write_map(path: Path, layers: dict) -> dict[str, int]:
     The file is built under a temporary name beside ``path`` (GDAL creates
     it, so it must not exist yet) and renamed over ``path`` when complete.
     """
-    from ._io import default_file_mode
+    from core.io import default_file_mode
 
     engine = gis_engine()
     path = Path(path)

@@ -106,7 +106,7 @@ def write_graphml(path: str | Path, nodes, edges, *, name: str | None = None, at
     """Write ``graph.graphml`` (atomically unless ``atomic=False``, e.g. inside a folder renamed as a whole)."""
     data = graphml_text(nodes, edges, name=name).encode("utf-8")
     if atomic:
-        from ._io import write_bytes
+        from core.io import write_bytes
 
         write_bytes(path, data)
     else:

@@ -276,7 +276,7 @@ def make_corrector(protected: frozenset[str], *, mode: str = "auto", url: str | 
     ``mode`` is ``auto``, ``languagetool`` or ``offline``. ``url`` defaults to
     ``$LANGUAGETOOL_URL``. Returns the corrector and a sentence saying why it was chosen.
     """
-    from ._errors import ConfigError
+    from core.errors import ConfigError
 
     if mode not in {"auto", "languagetool", "offline"}:
         msg = f"The spelling corrector must be auto, languagetool or offline, got {mode!r}."

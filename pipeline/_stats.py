@@ -103,7 +103,7 @@ def write_histograms(lengths: dict[str, list[int]], out_dir: Path) -> list[Path]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ._io import atomic_path
+    from core.io import atomic_path
 
     titles = {"landmark": "(a) Landmark descriptions", "directional": "(b) Local directional instructions",
               "navigational": "(c) Complete navigational instructions"}

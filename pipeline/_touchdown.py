@@ -128,8 +128,8 @@ class TouchdownGraph:
     @classmethod
     def build(cls, nodes, edges, panos) -> TouchdownGraph:
         """Build from the graph stage's nodes/edges and the panorama index (``node_id, pano_id, heading_deg``)."""
-        from ._errors import InputFileError
-        from navigation._geo import bearing_deg
+        from core.errors import InputFileError
+        from core.geo import bearing_deg
         from .export import node_panoids
 
         nodes = nodes.sort_values("node_id")
@@ -193,7 +193,7 @@ class TouchdownGraph:
 
     def record(self, rec: dict) -> dict:
         """Return the Touchdown record of a release route record (and note whether it can be walked)."""
-        from ._errors import InputFileError
+        from core.errors import InputFileError
 
         nodes = [int(x) for x in rec["nodes"]]
         if len(nodes) > 1:

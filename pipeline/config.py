@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ._errors import ConfigError
+from core.errors import ConfigError
 
 #: The repository's ``data/`` folder, unless ``TALK2NAV_DATA`` points elsewhere.
 DATA_DIR = Path(os.environ.get("TALK2NAV_DATA", Path(__file__).resolve().parent.parent / "data"))

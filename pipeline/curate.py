@@ -123,7 +123,7 @@ def region_names(graph_dir: str | Path) -> tuple[list[str], list[str]]:
     """
     import pandas as pd
 
-    from ._errors import InputFileError
+    from core.errors import InputFileError
 
     graph_dir = Path(graph_dir)
     edges = graph_dir / "edges.parquet"
@@ -189,7 +189,7 @@ REQUIRED = ("description_id", "route_id", "worker_id", "landmarks", "directions"
 
 def validate_descriptions(records: list[dict], *, where: str) -> None:
     """Check the fields curation needs, padding short lists with empty texts; report every problem at once."""
-    from ._errors import InputFileError
+    from core.errors import InputFileError
 
     problems = []
     seen = set()
@@ -418,8 +418,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import _io
-    from ._errors import InputFileError
+    from core import io as _io
+    from core.errors import InputFileError
     from ._spell import make_corrector, protected_vocabulary
     from .config import dataclass_from_section, load_region
 

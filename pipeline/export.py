@@ -71,7 +71,7 @@ class ExportConfig:
 
 
 def _sha256(path: Path) -> str:
-    from ._io import sha256_file
+    from core.io import sha256_file
 
     return sha256_file(path)
 
@@ -99,7 +99,7 @@ def pseudonym_key(region_dir: Path) -> tuple[bytes, str]:
     if not p.exists():
         import secrets
 
-        from ._io import write_text
+        from core.io import write_text
 
         write_text(p, secrets.token_hex(32) + "\n", mode=0o600)  # never readable by others, not even briefly
         os.chmod(p, 0o600)
@@ -109,7 +109,7 @@ def pseudonym_key(region_dir: Path) -> tuple[bytes, str]:
 def _write_parquet_table(path: Path, table) -> None:
     import pyarrow.parquet as pq
 
-    from ._io import atomic_path
+    from core.io import atomic_path
 
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
@@ -150,8 +150,8 @@ def read_inputs(region_dir: Path) -> Inputs:
     """Read and check every input of the export; a missing one names the stage to run."""
     import pandas as pd
 
-    from ._errors import InputFileError
-    from ._io import read_jsonl
+    from core.errors import InputFileError
+    from core.io import read_jsonl
 
     need = {
         "graph/nodes.parquet": "graph",
@@ -192,7 +192,7 @@ def read_follow_summary(path: Path) -> dict | None:
     """Read the follow task's Human row (``crowd/follows_summary.json``); None when there is none."""
     import json
 
-    from ._errors import InputFileError
+    from core.errors import InputFileError
 
     if not path.exists():
         return None
@@ -391,7 +391,7 @@ def link_pois(pois_path: Path, nodes, edges) -> "object":
     import shapely
     from scipy.spatial import cKDTree
 
-    from navigation._geo import LocalProjection
+    from core.geo import LocalProjection
 
     table = pq.read_table(pois_path)
     df = table.drop([c for c in table.column_names if c == "geometry"]).to_pandas()
@@ -828,8 +828,9 @@ def _export_release(
 
     import time
 
-    from . import _io, _release_schema, _stats, splits
-    from ._errors import EmptyRegionError, PipelineError
+    from core import io as _io
+    from . import _release_schema, _stats, splits
+    from core.errors import EmptyRegionError, Talk2NavError
 
     clock = [time.perf_counter(), time.process_time()]
     timings: dict[str, float] = {}
@@ -863,7 +864,7 @@ def _export_release(
         assign = splits.split_routes(route_ids, seed=cfg.seed, fractions=cfg.fractions)
         split_info = {"mode": "random", "seed": cfg.seed, "fractions": list(cfg.fractions)}
     elif cfg.split == "unseen":
-        from navigation._geo import LocalProjection
+        from core.geo import LocalProjection
 
         proj = LocalProjection(float(coords[:, 0].mean()), float(coords[:, 1].mean()))
         xy = np.column_stack(proj.to_xy(coords[:, 0], coords[:, 1]))
@@ -877,7 +878,7 @@ def _export_release(
         split_info = {"mode": "unseen", "by": us.by, "areas": us.n_areas, "held_out": us.held_out, "seed": cfg.seed,
                       "excluded_routes": len(us.excluded), "notes": us.notes}
     else:
-        from ._errors import ConfigError
+        from core.errors import ConfigError
 
         msg = f"[export] split must be 'random' or 'unseen', got {cfg.split!r}."
         raise ConfigError(msg)
@@ -924,7 +925,7 @@ def _export_release(
         if problems:
             more = f" (and {len(problems) - 5:,} more)" if len(problems) > 5 else ""
             msg = "Release records fail schema.json: " + "; ".join(problems[:5]) + more + "."
-            raise PipelineError(msg)
+            raise Talk2NavError(msg)
 
         lap("validate")
         _io.write_json(tmp / "schema.json", _release_schema.release_schema())
@@ -1074,7 +1075,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, **overrides)
     version = args.version or cfg.version
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", version):
-        from ._errors import ConfigError
+        from core.errors import ConfigError
 
         msg = f"--version must be letters, digits, '.', '_' or '-', got {version!r}."
         raise ConfigError(msg)

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ._errors import EmptyRegionError, InputFileError
-from navigation._geo import bearing_deg, haversine_m
-from ._io import atomic_path, write_json, write_parquet
+from core.errors import EmptyRegionError, InputFileError
+from core.geo import bearing_deg, haversine_m
+from core.io import atomic_path, write_json, write_parquet
 from .config import NetworkConfig
 from .osm import OSMExtract
 
@@ -297,7 +297,7 @@ def plot_graph(g: CityGraph, path: str | Path, *, buildings=None, pois=None, rou
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
-    from navigation._geo import LocalProjection
+    from core.geo import LocalProjection
 
     nodes = g.nodes
     proj = LocalProjection(nodes["lat"].mean(), nodes["lon"].mean())
@@ -372,7 +372,7 @@ def run(args) -> int:
     network = cfg.network if cfg else NetworkConfig()
     if args.spacing_m is not None:
         if args.spacing_m <= 0:
-            from ._errors import ConfigError
+            from core.errors import ConfigError
 
             raise ConfigError(f"--spacing-m must be positive, got {args.spacing_m!r}.")
         network = replace(network, spacing_m=args.spacing_m)

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ._errors import ConfigError, EmptyRegionError, InputFileError, PipelineError
+from core.errors import ConfigError, EmptyRegionError, InputFileError, Talk2NavError
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 N_LANDMARKS = 3
 
 
-class RankerMissingError(PipelineError, FileNotFoundError):
+class RankerMissingError(Talk2NavError, FileNotFoundError):
     """No trained ranker and no ``--scores`` file: nothing to score the views with."""
 
 
@@ -372,8 +372,8 @@ def plot_landmarks(rec: dict[str, Any], *, nodes: pd.DataFrame, edges: pd.DataFr
     from matplotlib.collections import LineCollection
     from PIL import Image
 
-    from navigation._geo import LocalProjection
-    from ._io import atomic_path
+    from core.geo import LocalProjection
+    from core.io import atomic_path
 
     by_id = nodes.set_index("node_id")
     lat = by_id.loc[rec["nodes"], "lat"].to_numpy(float)
@@ -484,7 +484,7 @@ def _config(args) -> tuple[LandmarksConfig, Path]:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from ._io import read_jsonl, write_jsonl
+    from core.io import read_jsonl, write_jsonl
 
     t0 = time.perf_counter()
     cfg, out_dir = _config(args)

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ._errors import EmptyRegionError, InputFileError
-from ._io import write_json
+from core.errors import EmptyRegionError, InputFileError
+from core.io import write_json
 
 log = logging.getLogger(__name__)
 
@@ -448,7 +448,7 @@ def resolve_source(cfg) -> Path:
             return Path(pyrosm.get_data(src.dataset, update=False))
         except ValueError as e:
             msg = f"{cfg._where()} [source] dataset {src.dataset!r} is not a pyrosm dataset ({e})."
-            from ._errors import ConfigError
+            from core.errors import ConfigError
 
             raise ConfigError(msg) from e
     if src.kind == "file":

@@ -36,9 +36,9 @@ import overpy.exception
 import requests
 from tqdm import tqdm
 
-from . import _io
-from ._errors import ConfigError, EmptyRegionError, OverpassError
-from ._retry import retry_after_s as _retry_after_s
+from core import io as _io
+from core.errors import ConfigError, EmptyRegionError, OverpassError
+from core.retry import retry_after_s as _retry_after_s
 
 if TYPE_CHECKING:
     from .config import RegionConfig

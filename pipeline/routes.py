@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._errors import ConfigError, GraphTooSmallError
-from navigation._geo import EARTH_RADIUS_M, LocalProjection
-from ._io import write_jsonl
+from core.errors import ConfigError, GraphTooSmallError
+from core.geo import EARTH_RADIUS_M, LocalProjection
+from core.io import write_jsonl
 from .config import RoutesConfig
 from .graph import CityGraph
 

@@ -27,7 +27,7 @@ LEVELS = (1, 2, 3, 4)
 
 
 def _check_fractions(fractions) -> tuple[float, float, float]:
-    from ._errors import ConfigError
+    from core.errors import ConfigError
 
     f = tuple(float(x) for x in fractions)
     if len(f) != 3 or any(x < 0 for x in f) or abs(sum(f) - 1.0) > 1e-9:
@@ -74,7 +74,7 @@ def area_labels(node_xy: np.ndarray, *, by: str = "cluster", k: int = 8, cell_m:
 
     ``node_xy`` is (N, 2) metres (e.g. ``LocalProjection``).
     """
-    from ._errors import ConfigError
+    from core.errors import ConfigError
 
     xy = np.asarray(node_xy, dtype=float)
     if by == "grid":
@@ -186,7 +186,7 @@ def unseen_split(
 
 def check_disjoint(routes: list[dict], assign: dict[str, str]) -> None:
     """Raise when a node of a val or test route is also on a train route."""
-    from ._errors import PipelineError
+    from core.errors import Talk2NavError
 
     train_nodes: set[int] = set()
     for r in routes:
@@ -197,7 +197,7 @@ def check_disjoint(routes: list[dict], assign: dict[str, str]) -> None:
     )
     if bad:
         msg = f"The unseen split is not disjoint: held-out routes {bad[:5]!r} share nodes with train routes."
-        raise PipelineError(msg)
+        raise Talk2NavError(msg)
 
 
 # --------------------------------------------------------------------------- difficulty levels

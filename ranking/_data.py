@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline._errors import InputFileError
+from core.errors import InputFileError
 
 #: The unit a worker judges -> the index column holding its image path.
 UNIT_COLUMNS = {"front": "view_front", "panorama": "path"}
@@ -24,7 +24,7 @@ def region_of(panos_dir: str | Path) -> str:
 
 def check_unit(unit: str) -> str:
     if unit not in UNIT_COLUMNS:
-        from pipeline._errors import ConfigError
+        from core.errors import ConfigError
 
         msg = f"unit must be one of {sorted(UNIT_COLUMNS)}, got {unit!r}."
         raise ConfigError(msg)
@@ -63,7 +63,7 @@ def load_index(panos_dir: str | Path, *, unit: str = "front", region: str | None
 
 def load_sequences(panos_dir: str | Path) -> list[dict]:
     """Read ``sequences.jsonl`` (route node order), or return [] when the folder has none."""
-    from pipeline._io import read_jsonl
+    from core.io import read_jsonl
 
     path = Path(panos_dir) / "sequences.jsonl"
     return read_jsonl(path) if path.is_file() else []

@@ -1,9 +1,9 @@
 """Exception classes for the ranking package; each subclasses the pipeline's nearest one."""
 
-from pipeline._errors import ConfigError, InputFileError, PipelineError
+from core.errors import ConfigError, InputFileError, Talk2NavError
 
 
-class TooFewImagesError(PipelineError, ValueError):
+class TooFewImagesError(Talk2NavError, ValueError):
     """The panos hold fewer admissible image pairs than were asked for."""
 
 
@@ -15,7 +15,7 @@ class UnknownImagesError(InputFileError):
     """Judgements name images that no given panos index holds."""
 
 
-class CheckpointError(PipelineError, ValueError):
+class CheckpointError(Talk2NavError, ValueError):
     """A ranker checkpoint is missing, unreadable, or from a different config."""
 
 

@@ -62,7 +62,7 @@ class RankerConfig:
         if self.huber_delta <= 0:
             problems.append(f"huber_delta must be positive, got {self.huber_delta!r}")
         if problems:
-            from pipeline._errors import ConfigError
+            from core.errors import ConfigError
 
             msg = "ranker config: " + "; ".join(problems) + "."
             raise ConfigError(msg)
@@ -227,7 +227,7 @@ def model_hash(model: nn.Module, cfg: RankerConfig) -> str:
 def save_checkpoint(path: str | Path, model: SiameseRanker, *, data_hash: str, metrics: dict,
                     train_config: dict) -> str:
     """Write model.pt atomically: state dict, config, data hash, metrics. Return the model hash."""
-    from pipeline._io import atomic_path
+    from core.io import atomic_path
 
     cfg = model.config
     mhash = model_hash(model, cfg)

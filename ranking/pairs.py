@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline._errors import InputFileError
+from core.errors import InputFileError
 
 from ._errors import TooFewImagesError
 
@@ -84,7 +84,7 @@ def _near_route_keys(node_ids: np.ndarray, sequences: list[dict], gap: int) -> n
 
 def _admissible(i, j, node, lat, lon, near_keys, cfg: PairsConfig) -> tuple[np.ndarray, dict]:
     """Return a mask of admissible pairs (i, j) and counts of each rejection reason."""
-    from navigation._geo import haversine_m
+    from core.geo import haversine_m
 
     k = int(node.max()) + 1
     ni, nj = node[i], node[j]
@@ -143,7 +143,7 @@ def _sample_region(index, sequences, n_pairs: int, cfg: PairsConfig, rng: np.ran
 
 def pois_in_view(index, pois_lat, pois_lon, *, radius_m: float, fov_deg: float, chunk: int = 512) -> np.ndarray:
     """Count the POIs within ``radius_m`` of each image and inside its field of view (``heading_deg`` +- fov/2)."""
-    from navigation._geo import angle_diff_deg, bearing_deg, haversine_m
+    from core.geo import angle_diff_deg, bearing_deg, haversine_m
 
     lat = index["lat"].to_numpy(float)
     lon = index["lon"].to_numpy(float)
@@ -199,7 +199,7 @@ def osm_gold_pairs(index, sequences, pois, cfg: PairsConfig, rng: np.random.Gene
 
 def read_gold_file(path: str | Path, index_by_id: dict[str, dict]) -> list[dict]:
     """Read requester gold labels (JSONL ``image_a``, ``image_b``, ``gold`` a|b|tie); check every line, report once."""
-    from pipeline._io import read_jsonl
+    from core.io import read_jsonl
 
     rows = read_jsonl(path)
     problems, out = [], []
@@ -348,7 +348,7 @@ def config_for(regions: list[str] | None, section: str, cls, overrides: dict):
 
 
 def run(args) -> int:
-    from pipeline._io import write_jsonl
+    from core.io import write_jsonl
     from pipeline.config import DATA_DIR
 
     from ._data import region_of

@@ -58,7 +58,7 @@ def scores_for(panos_dir: str | Path, ranker_dir: str | Path, *, unit: str | Non
     ``unit`` defaults to what the ranker was trained on (the front view unless told).
     ``expect`` (a RankerConfig) refuses a checkpoint trained with another config.
     """
-    from pipeline._io import write_parquet
+    from core.io import write_parquet
 
     from ._data import load_image_cache, load_index, sha256_file
     from .model import load_checkpoint

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline._errors import ConfigError, InputFileError
+from core.errors import ConfigError, InputFileError
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from pipeline._io import read_jsonl, write_jsonl
+    from core.io import read_jsonl, write_jsonl
 
     from ._data import region_of
 

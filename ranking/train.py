@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline._errors import ConfigError, InputFileError
+from core.errors import ConfigError, InputFileError
 
 from ._errors import NoJudgementsError, UnknownImagesError
 
@@ -84,7 +84,7 @@ _JUDGEMENT_FIELDS = ("pair_id", "image_a", "image_b", "winner")
 
 def load_judgements(path: str | Path) -> list[dict]:
     """Read and validate a judgements file; raise with how to get one when there is none."""
-    from pipeline._io import read_jsonl
+    from core.io import read_jsonl
 
     path = Path(path)
     if not path.is_file():
@@ -350,7 +350,7 @@ def write_curve(path: str | Path, history: list[dict], *, best_epoch: int, title
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline._io import atomic_path
+    from core.io import atomic_path
 
     ep = [h["epoch"] for h in history]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(8, 3), dpi=100)
@@ -383,7 +383,7 @@ def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], ou
     """Train from a judgements file and panos folders; write model.pt, metrics.json, curve.png. Return metrics."""
     import torch
 
-    from pipeline._io import write_json
+    from core.io import write_json
 
     from ._data import load_image_cache, load_index, sha256_file
     from .model import RankerConfig, load_checkpoint, save_checkpoint

@@ -642,7 +642,7 @@ def test_the_instruction_is_shown_as_text_never_as_markup(fapp):
 
 
 def _fake_release(root, desc_id: str, nodes: list[int]) -> None:
-    """A release folder with one test-split record of ``nodes`` (what pipeline.release reads, no more)."""
+    """A release folder with one test-split record of ``nodes`` (what navigation.release reads, no more)."""
     rec = {"id": desc_id, "route_id": ROUTE, "split": "test", "level": 4, "nodes": nodes,
            "pano_ids": [None] * len(nodes), "coordinates": [[0.0, 0.0]] * len(nodes),
            "headings_deg": [90.0] * len(nodes), "start_heading": 90.0, "end_heading": 270.0,

@@ -12,7 +12,8 @@ from urllib.parse import parse_qs
 
 import pytest
 
-from pipeline import _io, config, curate
+from core import io as _io
+from pipeline import config, curate
 from pipeline._spell import SymSpellCorrector, apply_edits, clean_text, make_corrector, protected_vocabulary
 
 ROOT = Path(__file__).resolve().parent.parent

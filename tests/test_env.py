@@ -11,9 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import env, export
-from pipeline._errors import ConfigError
-from pipeline.release import load_release
+from navigation import env
+from pipeline import export
+from core.errors import ConfigError
+from navigation.release import load_release
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -150,7 +151,7 @@ def test_a_road_inside_the_sector_is_taken_in_strict_mode_exactly_when_its_bin_i
 
 
 def test_graph_reads_a_region_graph_folder_or_a_release(rel, tmp_path):
-    from pipeline._errors import InputFileError
+    from core.errors import InputFileError
 
     a, b = env.Graph.read(rel.root), env.Graph.read(rel.root / "graph")
     assert a.n == b.n and np.array_equal(a.indices, b.indices) and np.array_equal(a.weights, b.weights)
@@ -279,7 +280,7 @@ def test_a_move_past_the_budget_is_not_made_and_truncates(rel):
 def test_observations_recentre_the_panorama_on_the_heading_and_draw_the_memory(rel):
     from PIL import Image
 
-    from pipeline.panoramas.projection import roll_to_heading
+    from navigation.projection import roll_to_heading
 
     nav = env.NavEnv(rel, split="train", level=4, config=env.EnvConfig(images=True, view_size=16))
     r = nav.records[0]

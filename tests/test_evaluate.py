@@ -13,10 +13,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import _io, env, evaluate, export
+from core import io as _io
+from navigation import env, evaluate
+from pipeline import export
 from pipeline.__main__ import main
-from pipeline._errors import InputFileError
-from pipeline.release import load_release
+from core.errors import InputFileError
+from navigation.release import load_release
 
 ROOT = Path(__file__).resolve().parent.parent
 EARTH_RADIUS_M = 6_371_008.8
@@ -163,7 +165,7 @@ def _lev(a, b) -> int:
 
 
 def _grid(n: int = 6, step: float = 30.0) -> env.Graph:
-    from pipeline._geo import LocalProjection
+    from core.geo import LocalProjection
 
     rr, cc = np.divmod(np.arange(n * n), n)
     lat, lon = LocalProjection(60.0, 24.0).to_latlon(cc * step, rr * step)

@@ -11,8 +11,9 @@ import pandas as pd
 import pytest
 from jsonschema import Draft202012Validator
 
-from pipeline import _io, config, curate, export
-from pipeline._errors import EmptyRegionError, InputFileError
+from core import io as _io
+from pipeline import config, curate, export
+from core.errors import EmptyRegionError, InputFileError
 from pipeline._spell import SymSpellCorrector, protected_vocabulary
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -100,7 +101,7 @@ def test_route_record_contents(release):
 
 
 def test_memory_images_are_written_with_their_scale(release):
-    from pipeline import memory
+    from navigation import memory
 
     out, _, _ = release
     r = _io.read_jsonl(out / "routes" / "train.jsonl")[0]

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline._errors import EmptyRegionError
-from pipeline._geo import bearing_deg, haversine_m
+from core.errors import EmptyRegionError
+from core.geo import bearing_deg, haversine_m
 from pipeline.config import NetworkConfig
 from pipeline.graph import CityGraph, graph_from_osm
 from pipeline.osm import _extract_from_elements

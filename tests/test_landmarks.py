@@ -15,7 +15,7 @@ from PIL import Image
 
 from pipeline import landmarks
 from pipeline.__main__ import main
-from pipeline._geo import LocalProjection, haversine_m
+from core.geo import LocalProjection, haversine_m
 from pipeline.landmarks import (
     LandmarksConfig,
     distance_to_intersection_ahead,

@@ -162,5 +162,5 @@ def test_the_stage_dependency_lists_are_complete_and_specific():
     assert "annotation_ui/migrations/versions/0001_initial_schema.py" in app  # the "migrations" folder db.py names
     if (ROOT / "navigation" / "__init__.py").is_file():
         assert any(p.startswith("navigation/") for p in export)
-        assert any(p.startswith("navigation/") for p in _deps.closure("pipeline.evaluate"))
+        assert any(p.startswith("navigation/") for p in _deps.closure("navigation.evaluate"))
     assert all((ROOT / p).is_file() for p in routes + panos + export + app)

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import memory
-from pipeline._errors import ConfigError
-from pipeline.memory import MemoryStyle, render_memory, render_memory_steps, scale_for_extent
+from navigation import memory
+from core.errors import ConfigError
+from navigation.memory import MemoryStyle, render_memory, render_memory_steps, scale_for_extent
 
 
 def test_defaults_follow_the_paper():

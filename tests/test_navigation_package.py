@@ -18,7 +18,7 @@ FORBIDDEN_ANYWHERE = ("flask", "boto3", "sqlalchemy", "gunicorn", "pyrosm", "mlc
 
 def test_importing_navigation_loads_neither_torch_nor_the_pipeline():
     code = ("import sys\n"
-            "import navigation, navigation.env, navigation.evaluate, navigation.release\n"
+            "import navigation, navigation.env, navigation.evaluate, navigation.release, core.io\n"
             f"print(' '.join(m for m in {FORBIDDEN_AT_IMPORT!r} if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.split() == []
@@ -43,25 +43,25 @@ def test_no_navigation_module_imports_the_pipeline_or_its_stack():
     assert bad == []
 
 
-def test_torch_names_are_served_lazily_and_the_old_names_are_the_same_modules():
-    import navigation.env
-    import navigation.evaluate
-    import navigation.release
-    import pipeline.env
-    import pipeline.evaluate
-    import pipeline.release
+def test_torch_names_are_served_lazily_and_the_errors_are_the_shared_ones():
+    from core.errors import ConfigError, InputFileError, Talk2NavError
     from navigation import errors
-    from pipeline._errors import ConfigError, InputFileError, PipelineError
 
-    assert pipeline.env is navigation.env and pipeline.evaluate is navigation.evaluate
-    assert pipeline.release is navigation.release
     assert InputFileError is errors.InputFileError and ConfigError is errors.ConfigError
-    assert issubclass(InputFileError, PipelineError)
+    assert errors.NavigationError is Talk2NavError and issubclass(InputFileError, Talk2NavError)
     from navigation.dataset import NavigationDataset, collate_routes
     from navigation.release import NavigationDataset as lazy
     from navigation.release import collate_routes as lazy_collate
 
     assert lazy is NavigationDataset and lazy_collate is collate_routes
+
+
+def test_core_imports_no_other_package_of_the_project():
+    files = sorted((ROOT / "core").rglob("*.py"))
+    assert {p.name for p in files} >= {"io.py", "errors.py", "geo.py", "retry.py"}
+    bad = [f"{p.relative_to(ROOT)}:{line}: {name}" for p in files for line, name in _imported_names(p)
+           if name.split(".")[0] in FORBIDDEN_ANYWHERE + ("navigation", "torch")]
+    assert bad == []
 
 
 def test_navigation_cli_evaluate_is_the_pipeline_stage():
@@ -71,7 +71,7 @@ def test_navigation_cli_evaluate_is_the_pipeline_stage():
     assert args._run.__module__ == "navigation.evaluate"
     from pipeline.__main__ import STAGES
 
-    assert ("evaluate", "pipeline.evaluate") in [(s, m) for s, m, _ in STAGES]
+    assert ("evaluate", "navigation.evaluate") in [(s, m) for s, m, _ in STAGES]
 
 
 def test_navigation_cli_turns_a_bad_release_into_one_line_and_status_2(tmp_path, capsys):

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from pipeline._errors import EmptyRegionError, InputFileError
+from core.errors import EmptyRegionError, InputFileError
 from pipeline.osm import load_osm, parse_height_m, parse_levels
 
 from _paths import ROOT, shared_file

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from pipeline import config as config_mod
 from pipeline import overpass
-from pipeline._errors import ConfigError, EmptyRegionError, OverpassError
+from core.errors import ConfigError, EmptyRegionError, OverpassError
 from pipeline.config import RegionConfig, SourceConfig
 
 try:  # tests/ as a package, or tests/ on sys.path (pytest's default rootdir-less import)
@@ -174,7 +174,7 @@ def test_429_honours_retry_after_seconds(tmp_path):
 
 
 def test_429_honours_retry_after_http_date(tmp_path, monkeypatch):
-    from pipeline import _retry
+    from core import retry as _retry
 
     now = dt.datetime(2026, 3, 1, 12, 0, 0, tzinfo=dt.timezone.utc)
 

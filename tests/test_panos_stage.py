@@ -18,7 +18,7 @@ import pytest
 from PIL import Image
 
 from _fake_streetview import FakePano, FakeStreetView, jpeg
-from pipeline._errors import EmptyRegionError, PipelineError
+from core.errors import EmptyRegionError, Talk2NavError
 from pipeline.panoramas import stage
 from pipeline.panoramas.base import OutputWriteError, PanosConfig, validate_config
 
@@ -232,7 +232,7 @@ def test_disk_full_is_a_clear_error_and_leaves_no_half_file(tmp_path, monkeypatc
         out = tmp_path / "out"
         with pytest.raises(OutputWriteError) as ei:
             stage.fetch_panoramas(jobs, routes, cfg, out_dir=out)
-        assert isinstance(ei.value, PipelineError)
+        assert isinstance(ei.value, Talk2NavError)
         assert str(ei.value).startswith("No space left on the device while writing '")
         assert "run the same command again" in str(ei.value)
         # Whatever is on disk is whole; the first node is complete and journaled; no temp files.
@@ -432,6 +432,6 @@ def test_the_corridor_is_the_off_route_nodes_within_reach_along_the_graph(tmp_pa
     problems = []
     try:
         validate_config(PanosConfig(corridor_m=-1.0), where="test")
-    except PipelineError as e:
+    except Talk2NavError as e:
         problems.append(str(e))
     assert problems and "corridor_m must be 0 (off) to 1000 metres, got -1.0" in problems[0]

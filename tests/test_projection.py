@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.panoramas.projection import VIEW_YAWS_DEG, four_views, perspective, roll_to_heading
+from navigation.projection import VIEW_YAWS_DEG, four_views, perspective, roll_to_heading
 
 W, H = 512, 256
 

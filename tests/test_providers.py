@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from _fake_streetview import FakePano, FakeStreetView, jpeg, world_equirect
-from pipeline._errors import ConfigError, InputFileError, ProviderError
+from core.errors import ConfigError, InputFileError, ProviderError
 from pipeline.panoramas._http import HttpClient, HttpFailure, HttpSettings, RateLimiter, RawCache, scrub
 from pipeline.panoramas.base import PanoRequest, PanosConfig, get_provider, validate_config
 from pipeline.panoramas.google import GoogleProvider, choose_zoom, cube_to_equirect

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from pipeline.__main__ import main
-from pipeline._geo import haversine_m
+from core.geo import haversine_m
 from ranking._errors import TooFewImagesError
 from ranking._synthetic import make_synthetic_panos
 from ranking.pairs import CRITERIA, PairsConfig, sample_pairs
@@ -145,7 +145,7 @@ def test_osm_gold_pairs_contrast_a_named_shop_with_nothing(panos_with_pois):
     assert all(r["gold"] is None and "gold_source" not in r for r in tasks)
     import geopandas as gpd
 
-    from pipeline._geo import angle_diff_deg, bearing_deg
+    from core.geo import angle_diff_deg, bearing_deg
 
     index = pd.read_parquet(panos / "index.parquet").set_index("pano_id")
     pois = gpd.read_parquet(panos.parent / "graph" / "pois.parquet")
@@ -175,7 +175,7 @@ def test_osm_gold_pairs_contrast_a_named_shop_with_nothing(panos_with_pois):
 
 
 def test_requester_gold_file_replaces_osm_gold_and_is_checked(panos_with_pois, tmp_path):
-    from pipeline._errors import InputFileError
+    from core.errors import InputFileError
 
     panos, _ = panos_with_pois
     ids = pd.read_parquet(panos / "index.parquet")["pano_id"].tolist()

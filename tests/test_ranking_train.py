@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.__main__ import main
-from pipeline._io import write_jsonl
+from core.io import write_jsonl
 from ranking._errors import CheckpointError, NoJudgementsError, UnknownImagesError
 from ranking._synthetic import make_synthetic_panos
 from ranking.model import RankerConfig, load_checkpoint

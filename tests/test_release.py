@@ -8,9 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from pipeline import env, export
-from pipeline._errors import InputFileError
-from pipeline.release import NavigationDataset, RouteRecord, Segment, collate_routes, load_release
+from navigation import env
+from pipeline import export
+from core.errors import InputFileError
+from navigation.release import NavigationDataset, RouteRecord, Segment, collate_routes, load_release
 
 ROOT = Path(__file__).resolve().parent.parent
 

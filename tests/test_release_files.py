@@ -13,8 +13,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import _gis, _io, export
-from pipeline._errors import InputFileError, PipelineError
+from core import io as _io
+from pipeline import _gis, export
+from core.errors import InputFileError, Talk2NavError
 from test_export import make_region
 
 GEO_LAYERS = ("nodes", "edges", "pois", "buildings", "trees")
@@ -113,7 +114,7 @@ def test_graph_layers_are_geoparquet_1_1_in_wgs84(release):
 
 
 def test_geoparquet_graph_still_reads_as_plain_tables(release):
-    from pipeline.env import Graph
+    from navigation.env import Graph
 
     nodes = pd.read_parquet(release / "graph" / "nodes.parquet")
     assert {"node_id", "lat", "lon", "is_intersection", "out_bearings", "degree", "osm_id"} <= set(nodes.columns)
@@ -210,5 +211,5 @@ def test_no_gis_engine_is_one_clear_error(monkeypatch):
     import importlib.util
 
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None)
-    with pytest.raises(PipelineError, match=r"Writing map.gpkg needs pyogrio \(or fiona\): `pip install pyogrio`"):
+    with pytest.raises(Talk2NavError, match=r"Writing map.gpkg needs pyogrio \(or fiona\): `pip install pyogrio`"):
         _gis.gis_engine()

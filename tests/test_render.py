@@ -12,10 +12,10 @@ import pytest
 from PIL import Image, ImageDraw
 from shapely.geometry import Point, Polygon
 
-from pipeline._errors import InputFileError
-from pipeline._geo import LocalProjection
+from core.errors import InputFileError
+from core.geo import LocalProjection
 from pipeline.panoramas.base import PanoRequest
-from pipeline.panoramas.projection import four_views, perspective, roll_to_heading
+from navigation.projection import four_views, perspective, roll_to_heading
 from pipeline.panoramas.render import (
     ATTRIBUTION,
     RenderProvider,

@@ -10,7 +10,7 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from pipeline._errors import GraphTooSmallError
+from core.errors import GraphTooSmallError
 from pipeline.config import RoutesConfig
 from pipeline.routes import Router, cluster_nodes, haversine_heuristic, sample_routes
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline import splits
-from pipeline._errors import ConfigError, PipelineError
+from core.errors import ConfigError, Talk2NavError
 from pipeline.curate import assemble_instruction
 
 
@@ -72,7 +72,7 @@ def test_unseen_split_holds_out_whole_areas_and_is_node_disjoint(by, seed):
 
 def test_check_disjoint_names_the_offending_routes():
     routes = [{"route_id": "a", "nodes": [1, 2, 3]}, {"route_id": "b", "nodes": [3, 4]}]
-    with pytest.raises(PipelineError, match=r"held-out routes \['b'\] share nodes with train routes"):
+    with pytest.raises(Talk2NavError, match=r"held-out routes \['b'\] share nodes with train routes"):
         splits.check_disjoint(routes, {"a": "train", "b": "test"})
 
 

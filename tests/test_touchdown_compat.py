@@ -23,7 +23,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import _io, _touchdown, export
+from core import io as _io
+from pipeline import _touchdown, export
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -268,7 +269,7 @@ def test_colliding_headings_are_nudged_apart_and_every_gold_path_still_walks(col
 
 def _star(bearings: list[float], *, back: bool = True, ring: bool = False):
     """Node 0 with a link to a node 50 m away at each bearing (and back, when ``back``; ``ring``: leaves in a ring)."""
-    from pipeline._geo import LocalProjection, bearing_deg
+    from core.geo import LocalProjection, bearing_deg
 
     b = np.radians(bearings)
     x, y = np.r_[0.0, 50 * np.sin(b)], np.r_[0.0, 50 * np.cos(b)]
@@ -332,7 +333,7 @@ def test_a_route_into_a_node_with_one_link_is_counted_as_not_walkable(tmp_path):
 
 
 def test_a_panorama_id_with_a_comma_is_refused():
-    from pipeline._errors import InputFileError
+    from core.errors import InputFileError
 
     nodes, edges = _star([0.0, 180.0])
     panos = pd.DataFrame({"node_id": [0], "pano_id": ["a,b"], "heading_deg": [0.0]})

@@ -29,7 +29,7 @@ from urllib.parse import urlencode, urlsplit
 
 import requests
 
-from pipeline._retry import retry_after_s
+from core.retry import retry_after_s
 
 from .base import Arrival, CrowdPlatform, PlatformConfigError, PlatformError, check_text_param
 
@@ -496,7 +496,7 @@ class ProlificClient:
 
 
 def _write_ledger(path: Path, book: dict) -> None:
-    from pipeline._io import write_json
+    from core.io import write_json
 
     write_json(path, book)
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from .._retry import retry_after_s as _retry_after_s
+from core.retry import retry_after_s as _retry_after_s
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ def secret_from_env(name: str, how_to_get_one: str) -> str:
 
     The message names the variable and says how to get a value; it never shows one.
     """
-    from .._errors import ProviderError
+    from core.errors import ProviderError
 
     value = os.environ.get(name, "").strip()
     if not value:

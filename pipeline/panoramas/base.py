@@ -16,7 +16,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from .._errors import ConfigError, PipelineError
+from core.errors import ConfigError, Talk2NavError
 
 Status = Literal["found", "missing", "failed"]
 
@@ -24,7 +24,7 @@ Status = Literal["found", "missing", "failed"]
 PROVIDERS = ("render", "google", "mapillary", "folder")
 
 
-class OutputWriteError(PipelineError, OSError):
+class OutputWriteError(Talk2NavError, OSError):
     """Writing an output failed in a way only the user can fix (disk full, no permission)."""
 
 

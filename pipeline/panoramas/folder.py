@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .._errors import InputFileError
-from navigation._geo import LocalProjection, haversine_m
+from core.errors import InputFileError
+from core.geo import LocalProjection, haversine_m
 from .base import PanoRequest, PanoResult, PanosConfig
 
 REQUIRED = ("file", "lat", "lon", "heading")

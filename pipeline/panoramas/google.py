@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .._errors import ProviderError
+from core.errors import ProviderError
 from ._http import HttpClient, HttpFailure, HttpSettings, RawCache, Retry, register_secret, scrub, secret_from_env
 from .base import PanoRequest, PanoResult, PanosConfig
 

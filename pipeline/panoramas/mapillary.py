@@ -19,8 +19,8 @@ import datetime as dt
 import math
 from typing import Any
 
-from .._errors import ProviderError
-from navigation._geo import EARTH_RADIUS_M, haversine_m
+from core.errors import ProviderError
+from core.geo import EARTH_RADIUS_M, haversine_m
 from ._http import HttpClient, HttpFailure, HttpSettings, RawCache, scrub, secret_from_env
 from .base import PanoRequest, PanoResult, PanosConfig
 

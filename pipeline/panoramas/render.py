@@ -49,8 +49,8 @@ import numba
 import numpy as np
 import pandas as pd
 
-from .._errors import InputFileError
-from navigation._geo import LocalProjection
+from core.errors import InputFileError
+from core.geo import LocalProjection
 from .base import PanoRequest, PanoResult
 
 log = logging.getLogger(__name__)

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from .._errors import ConfigError, EmptyRegionError, InputFileError, PipelineError, ProviderError
+from core.errors import ConfigError, EmptyRegionError, InputFileError, Talk2NavError, ProviderError
 from .base import PROVIDERS, OutputWriteError, PanoRequest, PanoResult, PanosConfig, get_provider, validate_config
 
 log = logging.getLogger(__name__)
@@ -192,7 +192,7 @@ def resolve_settings(args: argparse.Namespace) -> tuple[PanosConfig, Path, Path,
 
 
 def load_routes(path: Path, *, limit: int | None = None) -> list[dict]:
-    from .._io import read_jsonl
+    from core.io import read_jsonl
 
     routes = read_jsonl(path)
     if limit is not None:
@@ -426,7 +426,7 @@ def fetch_panoramas(
         state = State.from_records(prior, fp)
         live = len(state.panos) + len(state.nodes)
         if len(prior) > 2 * live + 1000:  # mostly superseded lines (many resumes, changed settings): compact
-            from .._io import write_jsonl
+            from core.io import write_jsonl
 
             write_jsonl(journal.path, [*state.panos.values(), *state.nodes.values()])
         if prior:
@@ -474,7 +474,7 @@ def fetch_panoramas(
                     if outcome["status"] == "failed" and not first_failure:
                         first_failure = outcome["reason"]
                         log.warning("node %d failed: %s", outcome["node_id"], outcome["reason"])
-        except (PipelineError, KeyboardInterrupt) as e:
+        except (Talk2NavError, KeyboardInterrupt) as e:
             interrupted = e
         finally:
             journal.close()
@@ -494,7 +494,7 @@ def fetch_panoramas(
             raise interrupted
         counts.update(written=written, reused=reused, first_failure=first_failure)
         try:
-            from .._io import write_json
+            from core.io import write_json
 
             if counts.get("found", 0) or not jobs:  # a run with no image at all is an error (check_outcome)
                 write_json(
@@ -540,7 +540,7 @@ def _exclusive(out_dir: Path):
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             msg = f"Another panos run is writing {str(out_dir)!r}; wait for it or pick another --out."
-            raise PipelineError(msg) from None
+            raise Talk2NavError(msg) from None
         yield
     finally:
         fh.close()
@@ -624,7 +624,7 @@ def process_job(ctx: _Context, job: NodeJob) -> dict:
     req = PanoRequest(job.node_id, job.lat, job.lon, float(job.headings[0]))
     try:
         result = ctx.provider.fetch(req)
-    except PipelineError:
+    except Talk2NavError:
         raise
     except OSError as e:
         if e.errno in _DISK_FULL:
@@ -643,7 +643,7 @@ def process_job(ctx: _Context, job: NodeJob) -> dict:
         rec = {"kind": "node", "fp": ctx.fp, "node_id": job.node_id, "status": status, "reason": _scrubbed(reason)}
         return {"node_id": job.node_id, "status": status, "reason": rec["reason"], "records": [rec]}
 
-    from navigation._geo import haversine_m
+    from core.geo import haversine_m
     from navigation.projection import four_views, roll_to_heading
 
     records = []
@@ -821,7 +821,7 @@ def write_outputs(jobs: list[NodeJob], routes: list[dict], state: State, cfg: Pa
     """Write index.parquet, sequences.jsonl and missing.jsonl from the journal state (atomically)."""
     import pandas as pd
 
-    from .._io import write_jsonl, write_parquet
+    from core.io import write_jsonl, write_parquet
 
     rows = []
     found = missing = failed = 0

@@ -1,9 +1,8 @@
-"""Atomic file output and JSON-lines input for the navigation side.
+"""Atomic file output and JSON-lines input, for every package.
 
-The pieces of ``pipeline._io`` that the release reader and the evaluator need;
-``pipeline._io`` imports them from here, so there is one implementation. A
-crash, a kill or a full disk never leaves a half-written file under its final
-name. The renamed file gets the mode a plain ``open()`` would give it under the
+Every artifact is written to a temporary file beside its final name, then
+renamed, so a crash, a kill or a full disk never leaves a half-written file
+under its final name. The renamed file gets the mode a plain ``open()`` would give it under the
 process umask (``0o666 & ~umask``), unless the caller asks for another ``mode``.
 """
 
@@ -11,11 +10,17 @@ from __future__ import annotations
 
 import contextlib
 import gzip
+import hashlib
 import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterable, Iterator
+
+from .errors import InputFileError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def current_umask() -> int:
@@ -81,8 +86,6 @@ def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
     """Read a JSON-lines file; a bad line raises with its file and line number."""
-    from .errors import InputFileError
-
     path = Path(path)
     if not path.exists():
         msg = f"{str(path)!r} does not exist."
@@ -100,3 +103,50 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
                 msg = f"{str(path)!r} line {i} is not valid JSON ({e.msg}); regenerate the file."
                 raise InputFileError(msg) from e
     return out
+
+
+def write_jsonl(path: str | os.PathLike, records: Iterable[dict]) -> int:
+    """Write one JSON object per line atomically; return the number of lines."""
+    n = 0
+    with atomic_path(path) as tmp:
+        opener = gzip.open if str(path).endswith(".gz") else open
+        with opener(tmp, "wt", encoding="utf-8") as fh:
+            for rec in records:
+                fh.write(json.dumps(rec, sort_keys=True, ensure_ascii=False))
+                fh.write("\n")
+                n += 1
+    return n
+
+
+def write_parquet(path: str | os.PathLike, df: "pd.DataFrame") -> None:
+    """Write a DataFrame (or GeoDataFrame) to Parquet atomically."""
+    with atomic_path(path) as tmp:
+        df.to_parquet(tmp, index=False)
+
+
+def publish_tree(root: str | os.PathLike, *, file_mode: int = 0o644, dir_mode: int = 0o755) -> None:
+    """Give every folder (``root`` included) ``dir_mode`` and every file ``file_mode``, whatever the umask.
+
+    For a tree other people, a web server or a tarball must read (a release).
+    Symbolic links are left as they are.
+    """
+    root = Path(root)
+    os.chmod(root, dir_mode)
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames:
+            p = os.path.join(dirpath, name)
+            if not os.path.islink(p):
+                os.chmod(p, dir_mode)
+        for name in filenames:
+            p = os.path.join(dirpath, name)
+            if not os.path.islink(p):
+                os.chmod(p, file_mode)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Return the hex SHA-256 of a file, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
