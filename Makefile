@@ -12,7 +12,7 @@ CFG      := data/regions/$(REGION).toml
 STAGE     = $(PY) -m pipeline
 
 .DEFAULT_GOAL := help
-.PHONY: help demo test install system-deps serve bench clean clean-region
+.PHONY: help demo test lint install system-deps serve bench clean clean-region
 
 # ------------------------------------------------ variables that change outputs
 #
@@ -98,11 +98,12 @@ DEPS_MK := data/.make/deps.mk
 DEPS_PY  = $(if $(wildcard $(PY)),$(PY),$(PYTHON))
 PKGS    := $(patsubst %/__init__.py,%,$(wildcard */__init__.py))
 PROJECT_PY := $(wildcard $(foreach p,$(PKGS),$(p)/*.py $(p)/*/*.py $(p)/*/*/*.py))
-# stage (or recipe) = the module it runs
-STAGE_MODULES := osm=pipeline.osm graph=pipeline.graph routes=pipeline.routes \
-	panos=pipeline.panoramas.stage pairs=ranking.pairs simulate_rank=ranking.simulate \
-	ranker=ranking.train landmarks=pipeline.landmarks simulate_crowd=annotation_ui.simulate \
-	app=annotation_ui.__main__ curate=pipeline.curate export=pipeline.export evaluate=navigation.evaluate
+# stage (or recipe) = the module it runs: for a stage, its CLI module (pipeline/cli/<stage>.py), whose
+# run() imports the implementation inside the function; pipeline/_deps.py follows that import too.
+STAGE_MODULES := osm=pipeline.cli.osm graph=pipeline.cli.graph routes=pipeline.cli.routes \
+	panos=pipeline.cli.panos pairs=ranking.cli.pairs simulate_rank=ranking.cli.simulate \
+	ranker=ranking.cli.train landmarks=pipeline.cli.landmarks simulate_crowd=annotation_ui.simulated.__main__ \
+	app=annotation_ui.__main__ curate=pipeline.cli.curate export=pipeline.cli.export evaluate=navigation.evaluate
 $(DEPS_MK): $(PROJECT_PY) Makefile
 	@mkdir -p $(@D)
 	@$(DEPS_PY) pipeline/_deps.py $(STAGE_MODULES) > $@.tmp && mv -f $@.tmp $@
@@ -126,11 +127,12 @@ help: ## show this help
 
 # --------------------------------------------------------------------- setup
 
-# The runtime install (what `make demo` needs) and the test tools on top of it.
+# The runtime install (what `make demo` needs: every extra, see pyproject.toml) and
+# the test tools on top of it.
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e .
+	$(PY) -m pip install --quiet -e '.[all]'
 	@touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed
@@ -197,7 +199,7 @@ follows: $(D)/crowd/follows.jsonl ## walks following the descriptions + the Huma
 # (never a route they described); then it exports. One recipe, both files.
 $(D)/crowd/descriptions.jsonl $(D)/crowd/follows.jsonl &: $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/pairs/tasks.jsonl $(STAMP_CROWD) $(call CROWD_CODE,simulate_crowd) | $(VENV)/.installed
 ifeq ($(CROWD),simulated)
-	$(PY) -m annotation_ui.simulate --region $(REGION) --through-app --out $(D)/crowd/
+	$(PY) -m annotation_ui.simulated --region $(REGION) --through-app --out $(D)/crowd/
 else
 	$(PY) -m annotation_ui export --region $(REGION) --out $(D)/crowd
 endif
@@ -228,8 +230,14 @@ demo: $(VENV)/.installed ## set everything up and run every stage on the bundled
 	@$(MAKE) --no-print-directory evaluate REGION=$(REGION)
 	@echo "demo finished: see $(D)/ (graph/map.png, routes.png, panos/, ranker/curve.png, landmark_plots/, eval/random.png, crowd/follows_summary.json)"
 
-test: $(VENV)/.installed-dev system-deps ## set up and run the whole test suite
+test: lint system-deps ## set up, lint, and run the whole test suite
 	$(PY) -m pytest -q
+
+# ruff, configured in pyproject.toml ([tool.ruff]): line length, complexity,
+# arguments, import order and placement, unused names. `make test` runs it first.
+LINTED := core navigation pipeline ranking annotation_ui tests bench deploy
+lint: $(VENV)/.installed-dev ## check the code with ruff (pyproject.toml [tool.ruff]); part of `make test`
+	$(PY) -m ruff check --no-cache $(LINTED)
 
 serve: $(VENV)/.installed ## run the annotation app on 127.0.0.1:5000 (PORT, DATABASE_URL, REGION)
 	REGION=$(REGION) $(PY) -m annotation_ui serve

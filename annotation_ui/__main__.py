@@ -9,6 +9,10 @@ from types import SimpleNamespace
 import click
 from flask.cli import AppGroup, ScriptInfo
 
+from . import cli, create_app, settings
+from .importer import REGION_RE
+from .platforms.base import PlatformConfigError
+
 PROG = "python -m annotation_ui"
 
 
@@ -22,9 +26,6 @@ def _make_app():
     Its database is opened (and migrated) only when the command first uses it, so a
     command that fails its own checks first leaves none behind.
     """
-    from . import create_app, settings
-    from .platforms.base import PlatformConfigError
-
     try:
         return create_app(lazy_db=True)
     except (settings.SettingsError, PlatformConfigError) as e:
@@ -52,9 +53,6 @@ def _one_line(e: click.ClickException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command; a usage or settings problem is one line on stderr and exit status 2."""
-    from . import cli
-    from .importer import REGION_RE
-
     argv = list(sys.argv[1:] if argv is None else argv) or ["--help"]
     # `import --region X` / `export --region X` with no REGION set: use X's default database.
     # (A --region that is not a region name is refused by the command's option, before any app exists.)

@@ -13,9 +13,12 @@ from pathlib import Path
 import sqlalchemy as sa
 from flask import Blueprint, abort, current_app, redirect, render_template, request, session, url_for
 
-from . import allocation, db, export as export_mod, importer, quality, security
+from . import allocation, db, importer, invites, quality, security
+from . import export as export_mod
+from .cli import make_follow_items, reward_for
+from .follow import dashboard_follow, followers_of, update_followers, walk_figure
 from .inputs import BadNumber, form_int, parse_int
-from .models import Assignment, Batch, Item, Payment, QualificationAttempt, Submission, Worker, utcnow
+from .models import Assignment, Batch, Invite, Item, Payment, QualificationAttempt, Submission, Worker, utcnow
 
 bp = Blueprint("admin", __name__, url_prefix="/admin")
 
@@ -85,8 +88,6 @@ def dashboard():
                         "qualification checks the short route only.")
     if not items.get("qual_route") and items:
         warnings.append("No qualification route was imported (landmarks.jsonl is missing).")
-    from .follow import dashboard_follow
-
     return render_template("admin/dashboard.html", items=items, pool=allocation.pool_counts(s), reviews=reviews,
                            flagged=flagged, workers=workers, quals=quals, batches=batches, to_review=to_review,
                            warnings=warnings, **dashboard_follow(s))
@@ -105,7 +106,8 @@ def publish():
             kinds = [k for k in ("rank", "describe", "follow") if request.form.get(f"kind_{k}")]
             if not kinds:
                 raise ValueError("Please choose at least one kind of task to publish.")
-            result = run_import_publish(db.begin_write(db.session()), region=region, kinds=kinds, workers_per_item=workers)
+            result = run_import_publish(db.begin_write(db.session()), region=region, kinds=kinds,
+                                        workers_per_item=workers)
         except BadNumber as e:
             error, status = str(e), 400
         except (ValueError, importer.ImportFilesError) as e:
@@ -126,8 +128,6 @@ def run_import_publish(s, *, region: str, kinds: list[str], workers_per_item: in
     cfg = current_app.config
     rep = importer.import_region(s, cfg["DATA_DIR"], region, qual_subroutes=int(cfg["QUAL_ROUTE_SUBROUTES"]))
     out = {"import": rep.summary(), "problems": rep.problems, "published": []}
-    from .cli import make_follow_items, reward_for
-
     for kind in kinds:
         if kind == "follow":  # from the stored descriptions (FOLLOW_FROM_REVIEW); authors kept off their own
             out["problems"].append(make_follow_items(s, region))
@@ -153,12 +153,8 @@ def _view(s, sub: Submission) -> dict:
     if sub.kind == "describe":
         sig["near_duplicates"] = quality.near_duplicates(sub.answer, _others_text(s, sub),
                                                          threshold=float(current_app.config["NEAR_DUPLICATE_JACCARD"]))
-        from .follow import followers_of
-
         out["followers"] = followers_of(s, sub)
     elif sub.kind == "follow":
-        from .follow import walk_figure
-
         out["figure"] = walk_figure(s, sub)
     return out
 
@@ -195,8 +191,6 @@ def submission(sid: int):
 
 
 def _reward(s, sub: Submission) -> int:
-    from .cli import reward_for
-
     return reward_for(sub.kind)
 
 
@@ -246,8 +240,6 @@ def reject(sid: int):
         importer.add_slot(s, sub.item, a.batch_id if a else None)
     s.commit()
     if res.rowcount == 1 and sub.kind == "follow":  # a rejected walk no longer counts for its description
-        from .follow import update_followers
-
         update_followers(s, sub.item_id)
     return redirect(request.form.get("back") if _local(request.form.get("back")) else url_for("admin.review"), 303)
 
@@ -263,7 +255,8 @@ def workers():
                                     .group_by(Submission.worker_id, Submission.review)):
         counts.setdefault(wid, {"pending": 0, "approved": 0, "rejected": 0})[review] = n
     fails = dict(s.execute(sa.select(QualificationAttempt.worker_id, sa.func.count())
-                           .where(QualificationAttempt.status == "failed").group_by(QualificationAttempt.worker_id)).all())
+                           .where(QualificationAttempt.status == "failed")
+                           .group_by(QualificationAttempt.worker_id)).all())
     return render_template("admin/workers.html", workers=ws, counts=counts, fails=fails)
 
 
@@ -310,8 +303,6 @@ def approve_rest(wid: str):
 @bp.route("/invite", methods=["GET", "POST"])
 @security.admin_required
 def invite():
-    from . import invites
-
     cfg = current_app.config
     s = db.session()
     links, error = [], None
@@ -336,9 +327,6 @@ def invite():
 @bp.post("/invite/<iid>/revoke")
 @security.admin_required
 def revoke_invite(iid: str):
-    from . import invites
-    from .models import Invite
-
     s = db.session()
     if len(iid) > 32 or s.get(Invite, iid) is None:
         abort(404, description="There is no such invite.")
@@ -352,8 +340,9 @@ def ledger_rows(s) -> list[dict]:
     cfg = current_app.config
     target = float(cfg["TARGET_HOURLY_USD"])
     time_by = {}
-    for wid, review, t, n in s.execute(sa.select(Submission.worker_id, Submission.review, sa.func.sum(Submission.time_s),
-                                                 sa.func.count()).group_by(Submission.worker_id, Submission.review)):
+    per_worker = (sa.select(Submission.worker_id, Submission.review, sa.func.sum(Submission.time_s), sa.func.count())
+                  .group_by(Submission.worker_id, Submission.review))
+    for wid, review, t, n in s.execute(per_worker):
         d = time_by.setdefault(wid, {"approved_s": 0.0, "all_s": 0.0, "n": 0, "approved": 0})
         d["all_s"] += float(t or 0)
         d["n"] += n
@@ -385,7 +374,8 @@ def ledger_rows(s) -> list[dict]:
 @security.admin_required
 def ledger():
     cfg = current_app.config
-    paper = {"rank": cfg["REWARD_RANK_CENTS"] / 100 / (5 / 3600), "describe": cfg["REWARD_DESCRIBE_CENTS"] / 100 / (180 / 3600)}
+    paper = {"rank": cfg["REWARD_RANK_CENTS"] / 100 / (5 / 3600),
+             "describe": cfg["REWARD_DESCRIBE_CENTS"] / 100 / (180 / 3600)}
     return render_template("admin/ledger.html", rows=ledger_rows(db.session()), target=cfg["TARGET_HOURLY_USD"],
                            paper=paper)
 

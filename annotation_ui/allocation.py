@@ -10,24 +10,70 @@ one UPDATE matches a row, the other matches none. The UNIQUE constraint on
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import functools
 import time
 import weakref
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from .db import Direct, autocommit, begin_write
-from .models import Assignment, Batch, Submission, Worker, utcnow
+from .models import Assignment, Batch, Item, Submission, Worker, utcnow
 
 
 @dataclass(frozen=True)
 class SubmitResult:
+    """What became of a submitted answer."""
+
     status: str  # stored | duplicate | lost
     submission_id: int | None = None
+
+
+@dataclass(frozen=True)
+class PlatformSession:
+    """The crowd platform's session a lease is taken under (MTurk assignment and HIT, Prolific session and study).
+
+    Both are None for self-hosted workers. A lease taken under one session is
+    offered back only under that session (see ``active_lease``).
+    """
+
+    external_assignment_id: str | None = None
+    external_task_id: str | None = None
+
+
+@dataclass(frozen=True)
+class StoredAnswer:
+    """An answer as it is stored, with what the app measured about it (time on task, typing, quality signals)."""
+
+    answer: dict
+    time_s: float
+    signals: dict
+    keystrokes: int | None = None
+    paste_events: int | None = None
+
+
+@dataclass(frozen=True)
+class Lease:
+    """What storing an answer needs of a lease: its id, its kind, and when time on task started."""
+
+    id: str
+    kind: str
+    served_at: dt.datetime | None
+    leased_at: dt.datetime | None = None
+
+
+def lease_seconds(cfg: Mapping[str, Any], kind: str) -> int:
+    """Return how long a lease of ``kind`` lasts (seconds).
+
+    ``LEASE_RANK_S`` for ranking (and gold pairs), ``LEASE_DESCRIBE_S`` for the rest.
+    """
+    return int(cfg["LEASE_RANK_S"] if kind in ("rank", "qual_rank") else cfg["LEASE_DESCRIBE_S"])
 
 
 # The statuses as SQL literals, not bound parameters: only then may the planner use the
@@ -65,26 +111,29 @@ def active_lease(s: Session, worker_id: str, kind: str, now: dt.datetime | None 
     return s.get(Assignment, aid) if aid is not None else None
 
 
+_CLAIM_TRIES = 4
+
+
 def claim(s: Session, worker_id: str, kind: str, *, lease_s: int, batch_id: int | None = None,
-          external_assignment_id: str | None = None, external_task_id: str | None = None,
-          now: dt.datetime | None = None, tries: int = 4) -> Assignment | None:
+          platform: PlatformSession = PlatformSession(), now: dt.datetime | None = None) -> Assignment | None:
     """Lease the next available assignment of ``kind`` to ``worker_id``; None when the pool is empty.
 
     One statement picks and takes a slot: ``UPDATE ... WHERE id = (SELECT ... LIMIT 1)``,
     with ``FOR UPDATE SKIP LOCKED`` on PostgreSQL so parallel claimers pass each
     other's rows, and under SQLite's write lock (``begin_write``) so they queue.
     Open slots go first, in hand-out order; then slots whose lease ran out.
-    Items the worker already holds or did are never offered. Commits.
+    Items the worker already holds or did are never offered. ``platform`` is the
+    crowd platform's session the lease is taken under. Commits.
     """
     now = now or utcnow()
     # A lease held under another platform session is not offered back (see active_lease).
-    held = active_lease(s, worker_id, kind, now, external_assignment_id=external_assignment_id)
+    held = active_lease(s, worker_id, kind, now, external_assignment_id=platform.external_assignment_id)
     if held is not None and extend(s, held.id, worker_id, lease_s=lease_s, now=now):
         return s.get(Assignment, held.id, populate_existing=True)
     params = {"p_worker": worker_id, "p_kind": kind, "p_now": now, "p_batch": batch_id,
-              "p_expires": now + dt.timedelta(seconds=lease_s), "p_ext_a": external_assignment_id,
-              "p_ext_t": external_task_id}
-    for _ in range(tries):
+              "p_expires": now + dt.timedelta(seconds=lease_s), "p_ext_a": platform.external_assignment_id,
+              "p_ext_t": platform.external_task_id}
+    for _ in range(_CLAIM_TRIES):
         for open_slots in (True, False):
             try:
                 begin_write(s)
@@ -145,15 +194,20 @@ def _any_available(s: Session, worker_id: str, kind: str, now: dt.datetime, batc
     return found
 
 
-def mark_served(s: Session, assignment: Assignment, now: dt.datetime | None = None) -> None:
-    """Record when the task page was first shown (the start of time on task)."""
-    if assignment.served_at is None:
-        now = now or utcnow()
-        begin_write(s)
-        s.execute(sa.update(Assignment).where(Assignment.id == assignment.id, Assignment.served_at.is_(None))
-                  .values(served_at=now).execution_options(synchronize_session=False))
-        s.commit()
-        assignment.served_at = s.scalar(sa.select(Assignment.served_at).where(Assignment.id == assignment.id))
+def mark_served(s: Session, assignment, now: dt.datetime | None = None) -> dt.datetime | None:
+    """Record when the task page was first shown (the start of time on task); return that time.
+
+    ``assignment`` is an ``Assignment`` or a ``TaskRecord`` (``id``, ``served_at``);
+    it is not changed: the caller keeps the time returned.
+    """
+    if assignment.served_at is not None:
+        return assignment.served_at
+    now = now or utcnow()
+    begin_write(s)
+    s.execute(sa.update(Assignment).where(Assignment.id == assignment.id, Assignment.served_at.is_(None))
+              .values(served_at=now).execution_options(synchronize_session=False))
+    s.commit()
+    return s.scalar(sa.select(Assignment.served_at).where(Assignment.id == assignment.id))
 
 
 def extend(s: Session, assignment_id: str, worker_id: str, *, lease_s: int, now: dt.datetime | None = None) -> bool:
@@ -195,7 +249,7 @@ def _dt_param(name: str):
 
 @dataclass(frozen=True)
 class Sampling:
-    """Which stored answers are put up for review: each worker's first ``first``, then one in ``every``, and all flagged.
+    """Which stored answers go to review: each worker's first ``first``, then one in ``every``, and all flagged.
 
     The rule is applied in the statement that stores the answer, to the worker's
     count of submissions as it is then (so two answers of one worker at once
@@ -252,8 +306,9 @@ _EXTEND_HELD = (sa.update(_A).where(_A.c.id == sa.bindparam("p_held"), _A.c.work
                 .values(lease_expires_at=_dt_param("p_expires")))
 
 
-def _submit_params(assignment, worker_id: str, *, answer: dict, time_s: float, keystrokes: int | None,
-                   paste_events: int | None, signals: dict, sampling: Sampling, now: dt.datetime) -> dict:
+def _submit_params(assignment, worker_id: str, *, answer: dict, time_s: float,  # noqa: PLR0913  (the stored fields, by name)
+                   keystrokes: int | None, paste_events: int | None, signals: dict, sampling: Sampling,
+                   now: dt.datetime) -> dict:
     """Bind an answer to the statements; ``assignment`` needs ``id``, ``kind`` and ``served_at`` or ``leased_at``."""
     return {"p_aid": assignment.id, "p_worker": worker_id, "p_kind": assignment.kind, "p_answer": answer,
             "p_started": assignment.served_at or assignment.leased_at, "p_now": now, "p_time_s": float(time_s),
@@ -271,8 +326,8 @@ def _store_answer(conn: sa.Connection, p: dict) -> int | None:
     return sid
 
 
-def submit(s: Session, assignment, worker, *, answer: dict, time_s: float, keystrokes: int | None,
-           paste_events: int | None, signals: dict, sampling: Sampling = Sampling(),
+def submit(s: Session, assignment, worker, *, answer: dict, time_s: float,  # noqa: PLR0913  (keyword-only stored fields)
+           keystrokes: int | None, paste_events: int | None, signals: dict, sampling: Sampling = Sampling(),
            now: dt.datetime | None = None) -> SubmitResult:
     """Store the answer exactly once; a replay returns ``duplicate``, a lost lease ``lost``.
 
@@ -282,36 +337,40 @@ def submit(s: Session, assignment, worker, *, answer: dict, time_s: float, keyst
     """
     p = _submit_params(assignment, worker.id, answer=answer, time_s=time_s, keystrokes=keystrokes,
                        paste_events=paste_events, signals=signals, sampling=sampling, now=now or utcnow())
+    return _submit(s, p)
+
+
+def _submit(s: Session, p: dict) -> SubmitResult:
+    """``submit`` with its parameters bound (``_submit_params``)."""
     begin_write(s)
     try:
         sid = _store_answer(s.connection(), p)
         if sid is None:
             s.rollback()
-            return _after_miss(s, assignment.id, worker.id)
+            return _after_miss(s, p["p_aid"], p["p_worker"])
         s.commit()
         return SubmitResult("stored", sid)
     except IntegrityError:
         s.rollback()
-        return _after_miss(s, assignment.id, worker.id)
+        return _after_miss(s, p["p_aid"], p["p_worker"])
 
 
-def submit_and_claim(s: Session, assignment, worker, *, answer: dict, time_s: float,
-                     keystrokes: int | None, paste_events: int | None, signals: dict, lease_s: int,
-                     sampling: Sampling = Sampling(), external_assignment_id: str | None = None,
-                     external_task_id: str | None = None,
+def submit_and_claim(s: Session, assignment, worker_id: str, answer: StoredAnswer, *, lease_s: int,
+                     sampling: Sampling = Sampling(), platform: PlatformSession = PlatformSession(),
                      now: dt.datetime | None = None) -> tuple[SubmitResult, str | None]:
     """Store the answer and lease the worker's next assignment of the same kind, in one write transaction.
 
     This is ``submit`` followed by ``claim`` (same rules: a lease the worker still
     holds comes back first, then open slots, then lapsed leases), committed once,
-    so the ranking loop costs one write per answer. Returns the submit's result and
-    the next assignment's id (None when the answer was not stored or nothing is left).
+    so the ranking loop costs one write per answer. ``assignment`` is as for
+    ``submit`` (a ``Lease`` will do). Returns the submit's result and the next assignment's id
+    (None when the answer was not stored or nothing is left).
     """
     now = now or utcnow()
-    p = _submit_params(assignment, worker.id, answer=answer, time_s=time_s, keystrokes=keystrokes,
-                       paste_events=paste_events, signals=signals, sampling=sampling, now=now)
-    p.update(p_batch=None, p_expires=now + dt.timedelta(seconds=lease_s), p_ext_a=external_assignment_id,
-             p_ext_t=external_task_id)
+    p = _submit_params(assignment, worker_id, answer=answer.answer, time_s=answer.time_s, keystrokes=answer.keystrokes,
+                       paste_events=answer.paste_events, signals=answer.signals, sampling=sampling, now=now)
+    p.update(p_batch=None, p_expires=now + dt.timedelta(seconds=lease_s), p_ext_a=platform.external_assignment_id,
+             p_ext_t=platform.external_task_id)
     write = _write_pg if s.get_bind().dialect.name == "postgresql" else _write_in_transaction
     try:
         sid, nxt = write(s, p)
@@ -319,18 +378,16 @@ def submit_and_claim(s: Session, assignment, worker, *, answer: dict, time_s: fl
         # A parallel request of this worker won a slot of the same item (or stored this
         # answer): nothing was written. Take the two steps apart; each resolves its race.
         s.rollback()
-        stored = submit(s, assignment, worker, answer=answer, time_s=time_s, keystrokes=keystrokes,
-                        paste_events=paste_events, signals=signals, sampling=sampling, now=now)
+        stored = _submit(s, p)
         if stored.status != "stored":
             return stored, None
         sid, nxt = stored.submission_id, None
     if sid is None:
-        return _after_miss(s, assignment.id, worker.id), None
+        return _after_miss(s, assignment.id, worker_id), None
     if nxt is None:
         # Nothing matched here; ``claim`` re-checks from the start (lapsed leases too; on
         # PostgreSQL, SKIP LOCKED may have passed the last rows while a parallel claim held them).
-        a = claim(s, worker.id, assignment.kind, lease_s=lease_s, external_assignment_id=external_assignment_id,
-                  external_task_id=external_task_id, now=now)
+        a = claim(s, worker_id, assignment.kind, lease_s=lease_s, platform=platform, now=now)
         nxt = a.id if a is not None else None
     return SubmitResult("stored", sid), nxt
 
@@ -400,8 +457,9 @@ def _pg_submit_and_claim_statement():
     other = sa.orm.aliased(Assignment)
     # Newest first, through ix_assignments_worker_status: the worker's live leases are its
     # newest entries there; the older ones are dead versions of leases since submitted.
-    held_id = (sa.select(other.id).where(other.worker_id == sa.bindparam("p_worker"), other.kind == sa.bindparam("p_kind"),
-                                          other.status == "leased", other.id != sa.bindparam("p_aid"))
+    held_id = (sa.select(other.id).where(other.worker_id == sa.bindparam("p_worker"),
+                                         other.kind == sa.bindparam("p_kind"),
+                                         other.status == "leased", other.id != sa.bindparam("p_aid"))
                .order_by(other.leased_at.desc()).limit(_ONE).scalar_subquery())
     held = (sa.update(_A).where(_A.c.id == held_id, _A.c.worker_id == sa.bindparam("p_worker"),
                                 _A.c.status == "leased", stored)
@@ -477,3 +535,113 @@ def _remaining_statements() -> dict:
 
 # Engine -> {kind: (batches version, monotonic time, items with an available slot)}.
 _available_counts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+# -- the worker and the task, as one request reads them ------------------------------
+@dataclass(frozen=True)
+class WorkerRecord:
+    """A worker as read for one request: the ``workers`` row's values.
+
+    Read by a Core select, not as an ORM ``Worker``: the worker is read on every
+    worker request, and on the ranking page together with the task in one round
+    trip straight on the driver (``db.Direct``, ``read_worker_and_task``). There an
+    ORM load (identity map, instance state, the session's work per row) cost more
+    request CPU than the statement costs the database (bench/RESULTS.md, "Cost of
+    one ranking pair"). Frozen: changes go through UPDATE statements, never
+    through the record.
+    """
+
+    id: str
+    platform: str
+    external_id: str
+    source: str
+    blocked: bool
+    blocked_reason: str | None
+    qualified_at: dt.datetime | None
+    n_submissions: int
+    created_at: dt.datetime
+    last_seen_at: dt.datetime | None
+
+
+@dataclass(frozen=True)
+class TaskItem:
+    """The item of a task, as the task page and its post need it."""
+
+    id: int
+    region: str
+    kind: str
+    key: str
+    payload: dict
+    gold: str | None
+
+
+@dataclass(frozen=True)
+class TaskRecord:
+    """An assignment with its item, as read for one task request (a Core select; see ``WorkerRecord``)."""
+
+    id: str
+    item_id: int
+    kind: str
+    status: str
+    worker_id: str | None
+    leased_at: dt.datetime | None
+    served_at: dt.datetime | None
+    external_assignment_id: str | None
+    item: TaskItem
+
+    def served(self, at: dt.datetime | None) -> TaskRecord:
+        """This task, first served at ``at`` (what ``mark_served`` returned)."""
+        return dataclasses.replace(self, served_at=at)
+
+
+_I = Item.__table__
+_WORKER_BY_ID = sa.select(_W).where(_W.c.id == sa.bindparam("wid"))
+_TASK_COLUMNS = [c.label(f"t_{c.name}") for c in (_A.c.id, _A.c.item_id, _A.c.kind, _A.c.status, _A.c.worker_id,
+                                                   _A.c.leased_at, _A.c.served_at, _A.c.external_assignment_id)]
+_TASK_COLUMNS += [c.label(f"t_item_{c.name}") for c in (_I.c.region, _I.c.kind, _I.c.key, _I.c.payload, _I.c.gold)]
+_TASK_BY_ID = sa.select(*_TASK_COLUMNS).join_from(_A, _I, _I.c.id == _A.c.item_id).where(_A.c.id == sa.bindparam("aid"))
+_WORKER_AND_TASK = Direct(sa.select(_W, *_TASK_COLUMNS)
+                          .select_from(_W.outerjoin(_A.join(_I, _I.c.id == _A.c.item_id),
+                                                    _A.c.id == sa.bindparam("aid")))
+                          .where(_W.c.id == sa.bindparam("wid")))
+
+
+def _worker_from_row(r) -> WorkerRecord:
+    return WorkerRecord(**{c.name: r[c.name] for c in _W.c})
+
+
+def _task_from_row(r) -> TaskRecord | None:
+    if r["t_id"] is None:
+        return None
+    item = TaskItem(id=r["t_item_id"], region=r["t_item_region"], kind=r["t_item_kind"], key=r["t_item_key"],
+                    payload=r["t_item_payload"], gold=r["t_item_gold"])
+    return TaskRecord(id=r["t_id"], item_id=r["t_item_id"], kind=r["t_kind"], status=r["t_status"],
+                      worker_id=r["t_worker_id"], leased_at=r["t_leased_at"], served_at=r["t_served_at"],
+                      external_assignment_id=r["t_external_assignment_id"], item=item)
+
+
+def read_worker(s: Session, worker_id: str) -> WorkerRecord | None:
+    """Read a worker's row (in the session's transaction); None when there is none."""
+    r = s.connection().execute(_WORKER_BY_ID, {"wid": worker_id}).mappings().first()
+    return _worker_from_row(r) if r is not None else None
+
+
+def read_worker_and_task(engine: sa.Engine, worker_id: str,
+                         assignment_id: str) -> tuple[WorkerRecord | None, TaskRecord | None]:
+    """Read a worker and an assignment with its item in one round trip (the task page and its post).
+
+    Runs in autocommit, straight on the driver (``db.Direct``); a write still gets
+    a transaction of its own from ``db.begin_write``. The task is None when there
+    is no such assignment; both are None when there is no such worker.
+    """
+    with autocommit(engine) as conn:
+        r = _WORKER_AND_TASK.first(conn, {"wid": worker_id, "aid": assignment_id})
+    if r is None:
+        return None, None
+    return _worker_from_row(r), _task_from_row(r)
+
+
+def read_task(s: Session, assignment_id: str) -> TaskRecord | None:
+    """Read an assignment and its item in one statement; None when there is no such assignment."""
+    r = s.connection().execute(_TASK_BY_ID, {"aid": assignment_id}).mappings().first()
+    return _task_from_row(r) if r is not None else None

@@ -8,16 +8,18 @@ read it as HTML.
 from __future__ import annotations
 
 import sqlalchemy as sa
-from flask import Blueprint, Response, abort, request
+from alembic.script import ScriptDirectory
+from flask import Blueprint, Response, abort, current_app, request
 from jinja2.utils import htmlsafe_json_dumps
 
-from . import allocation, db, security, worker as worker_bp
+from . import allocation, db, security
 from .models import Assignment, Submission, Worker
 
 bp = Blueprint("api", __name__, url_prefix="/api")
 
 
 def json_response(obj, status: int = 200) -> Response:
+    """``obj`` as JSON, with ``<``, ``>``, ``&`` and ``'`` escaped (see the module's docstring)."""
     return Response(htmlsafe_json_dumps(obj), status=status, mimetype="application/json")
 
 
@@ -27,8 +29,6 @@ _SCHEMA_HEAD: list[str] = []
 def _schema_head() -> str:
     """The newest migration of this code (read from migrations/ once per process)."""
     if not _SCHEMA_HEAD:
-        from alembic.script import ScriptDirectory
-
         _SCHEMA_HEAD.append(ScriptDirectory(str(db.MIGRATIONS_DIR)).get_current_head())
     return _SCHEMA_HEAD[0]
 
@@ -74,7 +74,7 @@ def heartbeat(ticket: str, aid: str):
         security.check_csrf(request.headers.get("X-CSRF-Token"), "task", a.id, data["w"])
     except security.CSRFError:
         abort(400, description="Bad token.")
-    ok = allocation.extend(s, a.id, data["w"], lease_s=worker_bp._lease_s(a.kind))
+    ok = allocation.extend(s, a.id, data["w"], lease_s=allocation.lease_seconds(current_app.config, a.kind))
     return json_response({"lease": "extended" if ok else "gone"}, 200 if ok else 409)
 
 

@@ -19,8 +19,10 @@
 from __future__ import annotations
 
 import logging
+import os
 import secrets
 import sys
+from pathlib import Path
 
 import click
 import sqlalchemy as sa
@@ -28,7 +30,15 @@ from flask import current_app
 from flask.cli import AppGroup
 from werkzeug.serving import WSGIRequestHandler
 
-from . import db, export as export_mod, importer
+from . import db, importer, invites, security
+from . import export as export_mod
+from . import reconcile as rec
+from .follow import recount_all_followers
+from .models import Invite, Item
+from .platforms import invite_url, mturk, prolific
+from .platforms.base import PlatformConfigError
+from .platforms.selfhosted import INVITE_ID_RE, invite_id_of
+from .security import redact_url_filter
 
 
 class _NoServerHeader(WSGIRequestHandler):
@@ -72,8 +82,6 @@ def _require_database() -> None:
     """
     url = sa.engine.make_url(current_app.config["DATABASE_URL"])
     if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
-        from pathlib import Path
-
         if not Path(url.database).exists():
             _fail(f"there is no database at {url.database!r}; import the region first (python -m annotation_ui "
                   f"import --region {current_app.config['REGION']}), or set DATABASE_URL or REGION.")
@@ -100,8 +108,10 @@ def import_and_publish(region: str, *, publish: bool, workers: int | None) -> di
 
 
 def reward_for(kind: str) -> int:
+    """The reward of one task of ``kind``, in cents (``REWARD_<KIND>_CENTS``)."""
     cfg = current_app.config
-    return int({"rank": cfg["REWARD_RANK_CENTS"], "follow": cfg["REWARD_FOLLOW_CENTS"]}.get(kind, cfg["REWARD_DESCRIBE_CENTS"]))
+    rewards = {"rank": cfg["REWARD_RANK_CENTS"], "follow": cfg["REWARD_FOLLOW_CENTS"]}
+    return int(rewards.get(kind, cfg["REWARD_DESCRIBE_CENTS"]))
 
 
 def make_follow_items(s, region: str, *, release_dir=None, split: str = "test", levels: tuple[int, ...] = (4,),
@@ -117,280 +127,277 @@ def make_follow_items(s, region: str, *, release_dir=None, split: str = "test", 
     return rep.summary()
 
 
+#: The app's commands (``register`` adds them, with ``db``, to ``app.cli``); each runs in an app context.
+_commands = AppGroup("annotation_ui")
+
+
+db_group = AppGroup("db", help="Database migrations.")
+
+
+@db_group.command("upgrade")
+@click.option("--revision", default="head")
+def upgrade_cmd(revision):
+    """Upgrade the database schema (Alembic)."""
+    db.upgrade(db.engine(), revision)
+    click.echo(f"Database at revision {db.current_revision(db.engine())}.")
+
+
+@db_group.command("current")
+def current_cmd():
+    """Print the schema revision."""
+    _require_database()
+    click.echo(db.current_revision(db.engine()) or "(empty)")
+
+
+@_commands.command("import")
+@click.option("--region", type=REGION_NAME, default=None, help="region name (default: REGION)")
+@click.option("--publish/--no-publish", default=True, help="also create assignments")
+@click.option("--workers", type=WORKERS, default=None, help="workers per item, 1-100 (default WORKERS_PER_ITEM)")
+def import_cmd(region, publish, workers):
+    """Import pairs/tasks.jsonl and landmarks.jsonl of a region into the database."""
+    region = region or current_app.config["REGION"]
+    try:
+        out = import_and_publish(region, publish=publish, workers=workers)
+    except (importer.ImportFilesError, ValueError) as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    for line in out["lines"]:
+        click.echo(line)
+
+
+@_commands.command("publish")
+@click.option("--kind", type=click.Choice(["rank", "describe", "follow"]), required=True)
+@click.option("--region", type=REGION_NAME, default=None)
+@click.option("--workers", type=WORKERS, default=None,
+              help="workers per item, 1-100 (default WORKERS_PER_ITEM; FOLLOWERS_PER_ITEM for follow)")
+@click.option("--release", "release_dir", default=None, type=click.Path(file_okay=False, exists=True),
+              help="follow: make the items from this release's instructions instead of the stored descriptions")
+@click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test"]),
+              help="follow --release: the split (the paper's Human row is on test)")
+@click.option("--level", "levels", multiple=True, type=click.Choice(["1", "2", "3", "4"]),
+              help="follow --release: difficulty levels (repeat; default 4, the full routes)")
+def publish_cmd(kind, region, workers, release_dir, split, levels):
+    """Give every item of KIND at least N worker slots."""
+    cfg = current_app.config
+    region = region or cfg["REGION"]
+    _require_database()
+    s = _session()
+    try:
+        if kind == "follow":
+            click.echo(make_follow_items(s, region, release_dir=release_dir, split=split,
+                                         levels=tuple(int(x) for x in levels) or (4,)))
+        n = int(workers if workers is not None else
+                (cfg["FOLLOWERS_PER_ITEM"] if kind == "follow" else cfg["WORKERS_PER_ITEM"]))
+        batch, k = importer.publish(s, region=region, kind=kind, workers_per_item=n, reward_cents=reward_for(kind))
+        s.commit()
+    except (importer.ImportFilesError, ValueError, FileNotFoundError) as e:
+        s.rollback()
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    finally:
+        s.close()
+    click.echo(f"Published {k:,} new {kind} assignments (batch {batch.id}).")
+
+
+@_commands.command("gold-from-consensus")
+@click.option("--region", type=REGION_NAME, default=None)
+@click.option("--min-votes", type=click.IntRange(1, 1000), default=3, show_default=True)
+def gold_cmd(region, min_votes):
+    """Make qualification gold pairs from unanimous approved judgements."""
+    _require_database()
+    s = _session()
+    try:
+        n = importer.gold_from_consensus(s, region=region or current_app.config["REGION"], min_votes=min_votes)
+        s.commit()
+    finally:
+        s.close()
+    click.echo(f"Added {n:,} gold pairs.")
+
+
+@_commands.command("recount-followers")
+@click.option("--region", type=REGION_NAME, default=None, help="only this region's follow items")
+def recount_cmd(region):
+    """Recount every description's followers and redo its "followers failed" flag.
+
+    A stored or rejected walk recounts its own description at once; run this
+    after changing FOLLOW_FLAG_MIN_FOLLOWERS, so every description is judged by it.
+    """
+    _require_database()
+    s = _session()
+    try:
+        n, failed = recount_all_followers(s, region=region)
+    finally:
+        s.close()
+    click.echo(f"Recounted the followers of {n:,} descriptions; {failed:,} flagged as mostly failed.")
+
+
+@_commands.command("export")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--region", type=REGION_NAME, default=None, help="only this region's items")
+def export_cmd(out_dir, region):
+    """Write judgements.jsonl, descriptions.jsonl and follows.jsonl into DIR (each atomically).
+
+    A kind the database holds none of is not written, so an existing file of
+    that name (say the simulated crowd's judgements) is kept; with nothing at
+    all to export, nothing is written and the command exits with 2.
+    """
+    _require_database()
+    s = _session()
+    try:
+        counts = export_mod.export(s, out_dir, region=region)
+    except export_mod.NothingToExport as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    finally:
+        s.close()
+    click.echo(f"Wrote {counts['judgements']:,} judgements, {counts['descriptions']:,} descriptions and "
+               f"{counts['follows']:,} follows (and the Human row, follows_summary.json) to {out_dir}.")
+    if counts["skipped"]:
+        click.echo(f"The database holds none for {', '.join(counts['skipped'])}: left as they were in {out_dir}.")
+
+
+@_commands.command("reconcile")
+@click.option("--platform", type=click.Choice(["prolific", "mturk"]), required=True)
+@click.option("--task", "task_ids", multiple=True,
+              help="Prolific study id or MTurk HIT id (repeat; default: every one stored answers came from)")
+@click.option("--production", is_flag=True, help="MTurk: the production requester API (default: the sandbox)")
+def reconcile_cmd(platform, task_ids, production):
+    """Compare stored answers with the platform's submissions; flag forged or unknown ones for review."""
+    _require_database()
+    s = _session()
+    try:
+        ids = list(task_ids) or rec.task_ids_of(s, platform)
+        if platform == "prolific":
+            client = prolific.ProlificClient()  # PROLIFIC_TOKEN from the environment
+        else:
+            client = mturk.MTurkRequester(production=production)
+        out = rec.reconcile(s, platform, client, ids)
+        s.commit()
+    except (ValueError, PlatformConfigError) as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    finally:
+        s.close()
+    for outcome, ext_ids in out.items():
+        shown = ", ".join(ext_ids[:5]) + (f" (and {len(ext_ids) - 5:,} more)" if len(ext_ids) > 5 else "")
+        click.echo(f"{outcome}: {len(ext_ids):,}" + (f"  {shown}" if ext_ids and outcome != "matched" else ""))
+
+
+@_commands.command("invite")
+@click.argument("worker_ids", nargs=-1, required=True)
+@click.option("--base-url", default=None, help="default http://HOST:PORT")
+@click.option("--days", type=click.IntRange(1, 365), default=None,
+              help="days the links stay valid (default INVITE_MAX_AGE_S, 14 days)")
+def invite_cmd(worker_ids, base_url, days):
+    """Print a self-hosted invite link per worker id (recorded, so each can be revoked)."""
+    cfg = current_app.config
+    base = base_url or f"http://{cfg['HOST']}:{cfg['PORT']}"
+    s = _session()
+    try:
+        db.begin_write(s)
+        made = [invites.issue(s, base, w, max_age_s=days * 86400 if days else None) for w in worker_ids]
+        s.commit()
+    except ValueError as e:
+        s.rollback()
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    finally:
+        s.close()
+    for _, link in made:
+        click.echo(link)
+    n = len(made)
+    valid_days = days or current_app.config["INVITE_MAX_AGE_S"] // 86400
+    click.echo(f"{n:,} invite{'s' if n != 1 else ''}, valid for {valid_days:,} "
+               "days; `revoke-invite LINK` withdraws one.", err=True)
+
+
+@_commands.command("revoke-invite")
+@click.argument("invites_or_links", nargs=-1)
+@click.option("--worker", "worker_ids", multiple=True, help="revoke every recorded invite of this worker id")
+def revoke_invite_cmd(invites_or_links, worker_ids):
+    """Revoke invites, by invite id (as `invite` printed it) or by the whole link.
+
+    The link stops letting anyone in, and the tasks opened from it stop working
+    (within INVITE_REVOCATION_CHECK_S). The worker is not blocked: send them a new
+    link. To revoke every invite at once, run `rotate-secret`.
+    """
+    if not invites_or_links and not worker_ids:
+        click.echo("error: name invite ids or links to revoke, or --worker WORKER_ID.", err=True)
+        sys.exit(2)
+    s = _session()
+    try:
+        n = 0
+        for x in invites_or_links:
+            got = invite_id_of(x, current_app.config["SECRET_KEY"])
+            if got is None and INVITE_ID_RE.fullmatch(x) and s.get(Invite, x) is not None:
+                got = (None, x)
+            if got is None:
+                click.echo(f"error: {x[:60]!r} is neither a recorded invite id nor an invite link signed by this "
+                           "app's SECRET_KEY; nothing was revoked.", err=True)
+                sys.exit(2)
+            n += invites.revoke(s, invite_id=got[1], worker_id=got[0])
+        for w in worker_ids:
+            n += invites.revoke(s, worker_id=w)
+    finally:
+        s.close()
+    click.echo(f"Revoked {n:,} invite{'s' if n != 1 else ''}.")
+
+
+@_commands.command("rotate-secret")
+@click.option("--yes", is_flag=True, help="do it without asking")
+def rotate_secret_cmd(yes):
+    """Make a new SECRET_KEY in the instance folder: every invite link, worker ticket and admin session ends.
+
+    Prolific and MTurk workers simply open the study again from the platform;
+    self-hosted workers need new invite links. Restart the app afterwards.
+    """
+    if os.environ.get("SECRET_KEY"):
+        click.echo("error: SECRET_KEY comes from the environment; set a new value there and restart the app.",
+                   err=True)
+        sys.exit(2)
+    if not yes:
+        click.confirm("Every invite link, worker link and admin session will stop working. Go on?", abort=True)
+    path = security.write_secret_key(current_app.instance_path)
+    click.echo(f"Wrote a new secret key to {path}; restart the app for it to take effect.")
+
+
+@_commands.command("serve")
+@click.option("--host", default=None)
+@click.option("--port", type=click.IntRange(1, 65535), default=None)
+@click.option("--import/--no-import", "do_import", default=True,
+              help="import and publish REGION first when the database has no tasks")
+def serve_cmd(host, port, do_import):
+    """Run the app with a threaded server (use gunicorn for many workers)."""
+    cfg = current_app.config
+    host = host or cfg["HOST"]
+    port = port or int(cfg["PORT"])
+    db.engine()  # open (and migrate) the database now, not on the first request
+    if do_import:
+        s = _session()
+        n = s.scalar(sa.select(sa.func.count()).select_from(Item))
+        s.close()
+        if not n:
+            try:
+                for line in import_and_publish(cfg["REGION"], publish=True, workers=None)["lines"]:
+                    click.echo(line)
+            except importer.ImportFilesError as e:
+                click.echo(f"warning: {e}", err=True)
+    if not cfg.get("ADMIN_PASSWORD"):
+        cfg["ADMIN_PASSWORD"] = secrets.token_urlsafe(12)
+        click.echo(f"ADMIN_PASSWORD was not set; this run's admin password is: {cfg['ADMIN_PASSWORD']}", err=True)
+    base = f"http://{host}:{port}"
+    if "selfhosted" in cfg["PLATFORMS_IN_USE"]:
+        click.echo(f"Try it as a worker: {invite_url(base, 'demo-worker', cfg['SECRET_KEY'])}")
+    click.echo(f"Requester pages: {base}/admin/")
+    # Worker URLs and invite links are bearer keys: the request log shows them redacted.
+    logging.getLogger("werkzeug").addFilter(redact_url_filter)
+    current_app.logger.addFilter(redact_url_filter)  # "Exception on /w/<ticket>/..." lines too
+    current_app.run(host=host, port=port, threaded=True, debug=False, use_reloader=False,
+                    request_handler=_NoServerHeader)
+
+
 def register(app) -> None:
-    dbg = AppGroup("db", help="Database migrations.")
-
-    @dbg.command("upgrade")
-    @click.option("--revision", default="head")
-    def upgrade_cmd(revision):
-        """Upgrade the database schema (Alembic)."""
-        db.upgrade(db.engine(), revision)
-        click.echo(f"Database at revision {db.current_revision(db.engine())}.")
-
-    @dbg.command("current")
-    def current_cmd():
-        """Print the schema revision."""
-        _require_database()
-        click.echo(db.current_revision(db.engine()) or "(empty)")
-
-    app.cli.add_command(dbg)
-
-    @app.cli.command("import")
-    @click.option("--region", type=REGION_NAME, default=None, help="region name (default: REGION)")
-    @click.option("--publish/--no-publish", default=True, help="also create assignments")
-    @click.option("--workers", type=WORKERS, default=None, help="workers per item, 1-100 (default WORKERS_PER_ITEM)")
-    def import_cmd(region, publish, workers):
-        """Import pairs/tasks.jsonl and landmarks.jsonl of a region into the database."""
-        region = region or current_app.config["REGION"]
-        try:
-            out = import_and_publish(region, publish=publish, workers=workers)
-        except (importer.ImportFilesError, ValueError) as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(2)
-        for line in out["lines"]:
-            click.echo(line)
-
-    @app.cli.command("publish")
-    @click.option("--kind", type=click.Choice(["rank", "describe", "follow"]), required=True)
-    @click.option("--region", type=REGION_NAME, default=None)
-    @click.option("--workers", type=WORKERS, default=None,
-                  help="workers per item, 1-100 (default WORKERS_PER_ITEM; FOLLOWERS_PER_ITEM for follow)")
-    @click.option("--release", "release_dir", default=None, type=click.Path(file_okay=False, exists=True),
-                  help="follow: make the items from this release's instructions instead of the stored descriptions")
-    @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test"]),
-                  help="follow --release: the split (the paper's Human row is on test)")
-    @click.option("--level", "levels", multiple=True, type=click.Choice(["1", "2", "3", "4"]),
-                  help="follow --release: difficulty levels (repeat; default 4, the full routes)")
-    def publish_cmd(kind, region, workers, release_dir, split, levels):
-        """Give every item of KIND at least N worker slots."""
-        cfg = current_app.config
-        region = region or cfg["REGION"]
-        _require_database()
-        s = _session()
-        try:
-            if kind == "follow":
-                click.echo(make_follow_items(s, region, release_dir=release_dir, split=split,
-                                             levels=tuple(int(x) for x in levels) or (4,)))
-            n = int(workers if workers is not None else
-                    (cfg["FOLLOWERS_PER_ITEM"] if kind == "follow" else cfg["WORKERS_PER_ITEM"]))
-            batch, k = importer.publish(s, region=region, kind=kind, workers_per_item=n, reward_cents=reward_for(kind))
-            s.commit()
-        except (importer.ImportFilesError, ValueError, FileNotFoundError) as e:
-            s.rollback()
-            click.echo(f"error: {e}", err=True)
-            sys.exit(2)
-        finally:
-            s.close()
-        click.echo(f"Published {k:,} new {kind} assignments (batch {batch.id}).")
-
-    @app.cli.command("gold-from-consensus")
-    @click.option("--region", type=REGION_NAME, default=None)
-    @click.option("--min-votes", type=click.IntRange(1, 1000), default=3, show_default=True)
-    def gold_cmd(region, min_votes):
-        """Make qualification gold pairs from unanimous approved judgements."""
-        _require_database()
-        s = _session()
-        try:
-            n = importer.gold_from_consensus(s, region=region or current_app.config["REGION"], min_votes=min_votes)
-            s.commit()
-        finally:
-            s.close()
-        click.echo(f"Added {n:,} gold pairs.")
-
-    @app.cli.command("recount-followers")
-    @click.option("--region", type=REGION_NAME, default=None, help="only this region's follow items")
-    def recount_cmd(region):
-        """Recount every description's followers and redo its "followers failed" flag.
-
-        A stored or rejected walk recounts its own description at once; run this
-        after changing FOLLOW_FLAG_MIN_FOLLOWERS, so every description is judged by it.
-        """
-        from .follow import recount_all_followers
-
-        _require_database()
-        s = _session()
-        try:
-            n, failed = recount_all_followers(s, region=region)
-        finally:
-            s.close()
-        click.echo(f"Recounted the followers of {n:,} descriptions; {failed:,} flagged as mostly failed.")
-
-    @app.cli.command("export")
-    @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
-    @click.option("--region", type=REGION_NAME, default=None, help="only this region's items")
-    def export_cmd(out_dir, region):
-        """Write judgements.jsonl, descriptions.jsonl and follows.jsonl into DIR (each atomically).
-
-        A kind the database holds none of is not written, so an existing file of
-        that name (say the simulated crowd's judgements) is kept; with nothing at
-        all to export, nothing is written and the command exits with 2.
-        """
-        _require_database()
-        s = _session()
-        try:
-            counts = export_mod.export(s, out_dir, region=region)
-        except export_mod.NothingToExport as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(2)
-        finally:
-            s.close()
-        click.echo(f"Wrote {counts['judgements']:,} judgements, {counts['descriptions']:,} descriptions and "
-                   f"{counts['follows']:,} follows (and the Human row, follows_summary.json) to {out_dir}.")
-        if counts["skipped"]:
-            click.echo(f"The database holds none for {', '.join(counts['skipped'])}: left as they were in {out_dir}.")
-
-    @app.cli.command("reconcile")
-    @click.option("--platform", type=click.Choice(["prolific", "mturk"]), required=True)
-    @click.option("--task", "task_ids", multiple=True,
-                  help="Prolific study id or MTurk HIT id (repeat; default: every one stored answers came from)")
-    @click.option("--production", is_flag=True, help="MTurk: the production requester API (default: the sandbox)")
-    def reconcile_cmd(platform, task_ids, production):
-        """Compare stored answers with the platform's submissions; flag forged or unknown ones for review."""
-        from . import reconcile as rec
-        from .platforms.base import PlatformConfigError
-
-        _require_database()
-        s = _session()
-        try:
-            ids = list(task_ids) or rec.task_ids_of(s, platform)
-            if platform == "prolific":
-                from .platforms.prolific import ProlificClient
-
-                client = ProlificClient()  # PROLIFIC_TOKEN from the environment
-            else:
-                from .platforms.mturk import MTurkRequester
-
-                client = MTurkRequester(production=production)
-            out = rec.reconcile(s, platform, client, ids)
-            s.commit()
-        except (ValueError, PlatformConfigError) as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(2)
-        finally:
-            s.close()
-        for outcome, ext_ids in out.items():
-            shown = ", ".join(ext_ids[:5]) + (f" (and {len(ext_ids) - 5:,} more)" if len(ext_ids) > 5 else "")
-            click.echo(f"{outcome}: {len(ext_ids):,}" + (f"  {shown}" if ext_ids and outcome != "matched" else ""))
-
-    @app.cli.command("invite")
-    @click.argument("worker_ids", nargs=-1, required=True)
-    @click.option("--base-url", default=None, help="default http://HOST:PORT")
-    @click.option("--days", type=click.IntRange(1, 365), default=None,
-                  help="days the links stay valid (default INVITE_MAX_AGE_S, 14 days)")
-    def invite_cmd(worker_ids, base_url, days):
-        """Print a self-hosted invite link per worker id (recorded, so each can be revoked)."""
-        from . import invites
-
-        cfg = current_app.config
-        base = base_url or f"http://{cfg['HOST']}:{cfg['PORT']}"
-        s = _session()
-        try:
-            db.begin_write(s)
-            made = [invites.issue(s, base, w, max_age_s=days * 86400 if days else None) for w in worker_ids]
-            s.commit()
-        except ValueError as e:
-            s.rollback()
-            click.echo(f"error: {e}", err=True)
-            sys.exit(2)
-        finally:
-            s.close()
-        for _, link in made:
-            click.echo(link)
-        n = len(made)
-        click.echo(f"{n:,} invite{'s' if n != 1 else ''}, valid for {days or current_app.config['INVITE_MAX_AGE_S'] // 86400:,} "
-                   "days; `revoke-invite LINK` withdraws one.", err=True)
-
-    @app.cli.command("revoke-invite")
-    @click.argument("invites_or_links", nargs=-1)
-    @click.option("--worker", "worker_ids", multiple=True, help="revoke every recorded invite of this worker id")
-    def revoke_invite_cmd(invites_or_links, worker_ids):
-        """Revoke invites, by invite id (as `invite` printed it) or by the whole link.
-
-        The link stops letting anyone in, and the tasks opened from it stop working
-        (within INVITE_REVOCATION_CHECK_S). The worker is not blocked: send them a new
-        link. To revoke every invite at once, run `rotate-secret`.
-        """
-        from . import invites
-        from .models import Invite
-        from .platforms.selfhosted import INVITE_ID_RE, invite_id_of
-
-        if not invites_or_links and not worker_ids:
-            click.echo("error: name invite ids or links to revoke, or --worker WORKER_ID.", err=True)
-            sys.exit(2)
-        s = _session()
-        try:
-            n = 0
-            for x in invites_or_links:
-                got = invite_id_of(x, current_app.config["SECRET_KEY"])
-                if got is None and INVITE_ID_RE.fullmatch(x) and s.get(Invite, x) is not None:
-                    got = (None, x)
-                if got is None:
-                    click.echo(f"error: {x[:60]!r} is neither a recorded invite id nor an invite link signed by this "
-                               "app's SECRET_KEY; nothing was revoked.", err=True)
-                    sys.exit(2)
-                n += invites.revoke(s, invite_id=got[1], worker_id=got[0])
-            for w in worker_ids:
-                n += invites.revoke(s, worker_id=w)
-        finally:
-            s.close()
-        click.echo(f"Revoked {n:,} invite{'s' if n != 1 else ''}.")
-
-    @app.cli.command("rotate-secret")
-    @click.option("--yes", is_flag=True, help="do it without asking")
-    def rotate_secret_cmd(yes):
-        """Make a new SECRET_KEY in the instance folder: every invite link, worker ticket and admin session ends.
-
-        Prolific and MTurk workers simply open the study again from the platform;
-        self-hosted workers need new invite links. Restart the app afterwards.
-        """
-        import os
-
-        from . import write_secret_key
-
-        if os.environ.get("SECRET_KEY"):
-            click.echo("error: SECRET_KEY comes from the environment; set a new value there and restart the app.",
-                       err=True)
-            sys.exit(2)
-        if not yes:
-            click.confirm("Every invite link, worker link and admin session will stop working. Go on?", abort=True)
-        path = write_secret_key(current_app.instance_path)
-        click.echo(f"Wrote a new secret key to {path}; restart the app for it to take effect.")
-
-    @app.cli.command("serve")
-    @click.option("--host", default=None)
-    @click.option("--port", type=click.IntRange(1, 65535), default=None)
-    @click.option("--import/--no-import", "do_import", default=True,
-                  help="import and publish REGION first when the database has no tasks")
-    def serve_cmd(host, port, do_import):
-        """Run the app with a threaded server (use gunicorn for many workers)."""
-        from .models import Item
-        from .platforms import invite_url
-
-        cfg = current_app.config
-        host = host or cfg["HOST"]
-        port = port or int(cfg["PORT"])
-        db.engine()  # open (and migrate) the database now, not on the first request
-        if do_import:
-            s = _session()
-            n = s.scalar(sa.select(sa.func.count()).select_from(Item))
-            s.close()
-            if not n:
-                try:
-                    for line in import_and_publish(cfg["REGION"], publish=True, workers=None)["lines"]:
-                        click.echo(line)
-                except importer.ImportFilesError as e:
-                    click.echo(f"warning: {e}", err=True)
-        if not cfg.get("ADMIN_PASSWORD"):
-            cfg["ADMIN_PASSWORD"] = secrets.token_urlsafe(12)
-            click.echo(f"ADMIN_PASSWORD was not set; this run's admin password is: {cfg['ADMIN_PASSWORD']}", err=True)
-        base = f"http://{host}:{port}"
-        if "selfhosted" in cfg["PLATFORMS_IN_USE"]:
-            click.echo(f"Try it as a worker: {invite_url(base, 'demo-worker', cfg['SECRET_KEY'])}")
-        click.echo(f"Requester pages: {base}/admin/")
-        from .security import redact_url_filter
-
-        # Worker URLs and invite links are bearer keys: the request log shows them redacted.
-        logging.getLogger("werkzeug").addFilter(redact_url_filter)
-        current_app.logger.addFilter(redact_url_filter)  # "Exception on /w/<ticket>/..." lines too
-        current_app.run(host=host, port=port, threaded=True, debug=False, use_reloader=False,
-                        request_handler=_NoServerHeader)
+    """Add the commands to ``app.cli`` (``__main__`` passes a stand-in whose ``cli`` makes the app lazily)."""
+    app.cli.add_command(db_group)
+    for command in _commands.commands.values():
+        app.cli.add_command(command)

@@ -19,6 +19,9 @@ from pathlib import Path
 from typing import Iterator
 
 import sqlalchemy as sa
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
 from flask import Flask, current_app, g
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -53,7 +56,8 @@ def make_engine(url: str, *, busy_timeout_ms: int = 10_000) -> Engine:
             cur.execute("PRAGMA wal_autocheckpoint=10000")
             cur.close()
 
-        gate = _WriteGate(Path(u.database).with_suffix(".write.lock")) if u.database and u.database != ":memory:" else None
+        on_disk = u.database and u.database != ":memory:"
+        gate = _WriteGate(Path(u.database).with_suffix(".write.lock")) if on_disk else None
 
         @sa.event.listens_for(engine, "begin")
         def _sqlite_begin(conn):
@@ -370,9 +374,8 @@ def _migration_lock(engine: Engine) -> Iterator[sa.Connection | None]:
                 conn.commit()
 
 
-def alembic_config(engine: Engine):
-    from alembic.config import Config
-
+def alembic_config(engine: Engine) -> Config:
+    """The Alembic configuration for ``engine``: this package's migrations, run on that engine."""
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
     cfg.set_main_option("sqlalchemy.url", engine.url.render_as_string(hide_password=False).replace("%", "%%"))
@@ -382,14 +385,11 @@ def alembic_config(engine: Engine):
 
 def upgrade(engine: Engine, revision: str = "head") -> None:
     """Run Alembic migrations up to ``revision`` (once, even with many processes)."""
-    from alembic import command
-
     with _migration_lock(engine):
         command.upgrade(alembic_config(engine), revision)
 
 
 def current_revision(engine: Engine) -> str | None:
-    from alembic.runtime.migration import MigrationContext
-
+    """The schema revision the database is at (None for an empty database)."""
     with engine.connect() as conn:
         return MigrationContext.configure(conn).get_current_revision()

@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 from core.io import write_json, write_jsonl
 
 from .models import Assignment, Item, Submission, Worker
+from .navigation import human_row
 
 log = logging.getLogger(__name__)
 
@@ -90,8 +91,6 @@ def follow_records(s: Session, region: str | None = None):
 
 def follows_summary(records: list[dict]) -> dict:
     """The Human row (paper Table 3) of exported walks: per source and level, rejected walks left out."""
-    from .navigation import human_row
-
     kept = [r for r in records if r["review"] != "rejected"]
     return {"rows": human_row(kept), "walks": len(records), "rejected_left_out": len(records) - len(kept),
             "paper_human_row": {"spl": 0.611, "ne_m": 124.5, "steps": 35.5},
@@ -138,9 +137,9 @@ def _write(out: Path, recs: dict[str, list[dict]], *, write_empty: bool) -> dict
 
 
 def export(s: Session, out_dir: str | Path, *, region: str | None = None, write_empty: bool = False) -> dict[str, int]:
-    """Write ``judgements.jsonl``, ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json``; return the counts.
+    """Write ``judgements.jsonl``, ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json``.
 
-    Each file is written atomically. A kind the database holds none of never
+    Each file is written atomically, and the counts are returned. A kind the database holds none of never
     replaces a file that holds data (say the simulated crowd's judgements, the
     ranker's input): that file is kept and named in ``counts["skipped"]``
     (``write_empty=True`` writes it empty all the same). When there is nothing at

@@ -15,8 +15,10 @@ the view is served by step number, already turned to face the walker's heading,
 from whichever store has that node (``imagery.py``). The walk stops by itself
 when its length reaches ``FOLLOW_BUDGET`` times the route's (the paper's 130%).
 
-URLs are ``/w/<ticket>/follow/...`` like the worker blueprint's, with the same
-ticket, qualification, CSRF (bound to the assignment) and platforms.
+URLs are ``/w/<ticket>/follow/...``: ``bp`` is a child of the ticket blueprint
+(``tickets.bp``), with the same ticket, worker, qualification, CSRF (bound to
+the assignment) and platforms. MTurk's preview shows the start view from
+``preview_bp`` (``/follow/preview/...``), with no ticket.
 """
 
 from __future__ import annotations
@@ -26,21 +28,22 @@ import io
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import sqlalchemy as sa
 from flask import Blueprint, Response, abort, current_app, g, redirect, render_template, request, url_for
 from jinja2.utils import htmlsafe_json_dumps
 from sqlalchemy.exc import IntegrityError
 
-from . import allocation, db, importer, quality, security, worker
+from . import allocation, db, importer, qualification, quality, security, tickets
 from .imagery import region_imagery
+from .inputs import clamp_int
 from .models import Assignment, FollowStep, Item, Submission, utcnow
-from .navigation import ACTION_NAMES, STOP, GraphMissingError, region_graph, sector_of
+from .navigation import ACTION_NAMES, STOP, GraphMissingError, human_row, region_graph, sector_of
 
-bp = Blueprint("follow", __name__)
-# The worker blueprint's ticket handling: /w/<ticket>/ URLs, the worker loaded per request.
-bp.url_value_preprocessor(worker._pull_ticket)
-bp.url_defaults(worker._push_ticket)
-bp.before_request(worker._load_worker)
+bp = Blueprint("follow", __name__, url_prefix="/follow")
+# Under the ticket blueprint: /w/<ticket>/follow/..., its ticket checked and its worker loaded per request.
+tickets.bp.register_blueprint(bp)
+preview_bp = Blueprint("follow_preview", __name__)
 
 VIEW_W, VIEW_H = 640, 320  # the page's canvas
 _LOST = ("Your time for this task ran out and it was given to another worker, so this walk could not be saved. "
@@ -125,7 +128,7 @@ def _wants_json() -> bool:
 
 def _own(aid: str) -> Assignment:
     a = db.session().get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
-    if a is None or a.worker_id != g.worker.id or a.kind != "follow" or not worker.bound_to_this_arrival(a):
+    if a is None or a.worker_id != g.worker.id or a.kind != "follow" or not tickets.bound_to_this_arrival(a):
         abort(404, description="There is no such task for you. It may have been given to another worker.")
     return a
 
@@ -138,17 +141,16 @@ def _knows_route(a: Assignment, describe_item: int | None) -> bool:
 
 
 # -- pages -------------------------------------------------------------------------------
-@bp.get("/w/<ticket>/follow/next")
+@bp.get("/next")
 def next_follow():
-    worker._not_blocked()
+    tickets.not_blocked()
     s = db.session()
     w = g.worker
-    if w.qualified_at is None and worker._needs_qualification(s):
+    if w.qualified_at is None and qualification.needs_qualification(s):
         return redirect(url_for("worker.home"), 303)
-    t = g.ticket_data
     for _ in range(20):
-        a = allocation.claim(s, w.id, "follow", lease_s=int(current_app.config["LEASE_DESCRIBE_S"]),
-                             external_assignment_id=t.get("ea"), external_task_id=t.get("et"))
+        a = allocation.claim(s, w.id, "follow", lease_s=allocation.lease_seconds(current_app.config, "follow"),
+                             platform=tickets.platform_session())
         if a is None:
             break
         describe_item = importer.describe_item_id(s, a.item.region, _payload(a)["route_id"])
@@ -157,7 +159,7 @@ def next_follow():
                 db.begin_write(s)
                 importer.exclude_worker(s, describe_item, w.id, kind="describe")
                 s.commit()
-            return redirect(url_for("follow.task", aid=a.id), 303)
+            return redirect(url_for("worker.follow.task", aid=a.id), 303)
         # A description of a route this worker described after the item was made: keep them off it.
         allocation.give_back(s, a.id, w.id)
         db.begin_write(s)
@@ -168,16 +170,16 @@ def next_follow():
                            home=True), 200
 
 
-@bp.get("/w/<ticket>/follow/<aid>")
+@bp.get("/<aid>")
 def task(aid: str):
-    worker._not_blocked()
+    tickets.not_blocked()
     s = db.session()
     a = _own(aid)
     if a.status == "submitted":
-        return redirect(url_for("follow.done", aid=a.id), 303)
-    allocation.mark_served(s, a)
+        return redirect(url_for("worker.follow.done", aid=a.id), 303)
+    allocation.mark_served(s, a)  # time on task starts (each step reads it back from the row)
     walk = _walk(a, _steps(s, a))
-    state = _state(a.item, walk, view_url=url_for("follow.view", aid=a.id, n=walk.n))
+    state = _state(a.item, walk, view_url=url_for("worker.follow.view", aid=a.id, n=walk.n))
     s.rollback()
     return _render(a.item, walk, state, mode="task", assignment=a,
                    csrf=security.csrf_token("task", a.id, g.worker.id))
@@ -190,7 +192,7 @@ def _render(item: Item, walk: Walk, state: dict, *, mode: str, assignment=None, 
         "follow/follow.html", mode=mode, parts=p.get("parts") or [], instruction=p.get("instruction") or "",
         state=state, csrf=csrf, assignment=assignment, budget_m=walk.budget_m,
         budget_pct=round(100 * float(cfg["FOLLOW_BUDGET"])), success_m=float(cfg["FOLLOW_SUCCESS_M"]),
-        step_url=url_for("follow.step", aid=assignment.id) if assignment is not None else None,
+        step_url=url_for("worker.follow.step", aid=assignment.id) if assignment is not None else None,
         heartbeat=url_for("api.heartbeat", ticket=g.ticket, aid=assignment.id) if assignment is not None else None,
         view_w=VIEW_W, view_h=VIEW_H), status
 
@@ -206,12 +208,12 @@ def preview_page():
     walk = Walk(node=int(p["gold"][0]), heading=float(p["start_heading"]), walked_m=0.0, steps=[],
                 budget_m=round(float(current_app.config["FOLLOW_BUDGET"]) * float(p["gold_length_m"]), 1),
                 max_steps=0, gold=[int(x) for x in p["gold"]], start_heading=float(p["start_heading"]))
-    state = _state(item, walk, view_url=url_for("follow.preview_view", item_id=item.id))
+    state = _state(item, walk, view_url=url_for("follow_preview.start_view", item_id=item.id))
     return _render(item, walk, state, mode="preview")
 
 
-@bp.get("/follow/preview/<int:item_id>.jpg")
-def preview_view(item_id: int):
+@preview_bp.get("/follow/preview/<int:item_id>.jpg")
+def start_view(item_id: int):
     """The start view of a follow item for MTurk's preview (no login): served only while MTurk is in use."""
     if "mturk" not in current_app.extensions["t2n_platforms"]:
         abort(404, description="There is no such image.")
@@ -222,7 +224,7 @@ def preview_view(item_id: int):
     return _view_response(item.region, int(p["gold"][0]), float(p["start_heading"]))
 
 
-@bp.get("/w/<ticket>/follow/<aid>/view/<int:n>.jpg")
+@bp.get("/<aid>/view/<int:n>.jpg")
 def view(aid: str, n: int):
     """The view after ``n`` steps of this walk (only steps already taken), turned to face the heading."""
     s = db.session()
@@ -250,7 +252,6 @@ def view_jpeg(region: str, node: int, heading: float) -> bytes | None:
     columns re-centres it. Serving it turned means the page never needs (or sees)
     which store an image came from.
     """
-    import numpy as np
     from PIL import Image
 
     cfg = current_app.config
@@ -285,10 +286,10 @@ def _step_error(message: str, status: int):
     return render_template("worker/message.html", title="Could not move", message=message, home=True), status
 
 
-@bp.post("/w/<ticket>/follow/<aid>/step")
+@bp.post("/<aid>/step")
 def step(aid: str):
     """Apply one action (0..7 move, 8 stop) for the walker; answer with the new state (JSON) or a redirect."""
-    worker._not_blocked()
+    tickets.not_blocked()
     s = db.session()
     a = s.get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
     if a is None or a.kind != "follow":
@@ -303,11 +304,11 @@ def step(aid: str):
         return _step_error(_LOST, 409)  # a valid token: this was theirs, and the lease went to someone else
     if a.status == "submitted":
         return _done_response(a)
-    action = worker._int(request.form.get("action"), None, lo=-1, hi=99)
+    action = clamp_int(request.form.get("action"), None, lo=-1, hi=99)
     if action is None or not 0 <= action <= STOP:
         return _step_error("Please choose a direction to walk in, or stop.", 422)
-    step_no = worker._int(request.form.get("step_no"), -1, lo=-1, hi=10**6)
-    client_ts = worker._int(request.form.get("client_ts_ms"), None, hi=10**14)
+    step_no = clamp_int(request.form.get("step_no"), -1, lo=-1, hi=10**6)
+    client_ts = clamp_int(request.form.get("client_ts_ms"), None, hi=10**14)
     steps = _steps(s, a)
     walk = _walk(a, steps)
     if step_no != walk.n:
@@ -361,8 +362,8 @@ def _after_lost(a: Assignment, walk: Walk):
 
 def _state_response(a: Assignment, walk: Walk, *, stale: bool = False):
     if not _wants_json():
-        return redirect(url_for("follow.task", aid=a.id), 303)
-    state = _state(a.item, walk, view_url=url_for("follow.view", aid=a.id, n=walk.n))
+        return redirect(url_for("worker.follow.task", aid=a.id), 303)
+    state = _state(a.item, walk, view_url=url_for("worker.follow.view", aid=a.id, n=walk.n))
     state["stale"] = stale
     db.session().rollback()
     return _json(state)
@@ -372,7 +373,7 @@ def _done_response(a: Assignment, stopped_by: str | None = None):
     if stopped_by is None:
         sub = db.session().scalar(sa.select(Submission).where(Submission.assignment_id == a.id))
         stopped_by = (sub.answer or {}).get("stopped_by") if sub is not None else None
-    url = url_for("follow.done", aid=a.id, why=stopped_by)
+    url = url_for("worker.follow.done", aid=a.id, why=stopped_by)
     if not _wants_json():
         return redirect(url, 303)
     msg = {"budget": "You have walked as far as this task allows, so the walk stopped here. It is saved.",
@@ -381,21 +382,21 @@ def _done_response(a: Assignment, stopped_by: str | None = None):
     return _json({"done": True, "redirect": url, "stopped_by": stopped_by, "message": msg})
 
 
-@bp.get("/w/<ticket>/follow/<aid>/done")
+@bp.get("/<aid>/done")
 def done(aid: str):
     a = _own(aid)
     if a.status != "submitted":
-        return redirect(url_for("follow.task", aid=a.id), 303)
+        return redirect(url_for("worker.follow.task", aid=a.id), 303)
     if g.ticket_data.get("p") == "mturk":
-        return worker._handoff(a.id)
+        return tickets.handoff(a.id)
     why = request.args.get("why") if request.args.get("why") in ("budget", "step_limit") else None
     return redirect(url_for("worker.home", done="follow", why=why), 303)
 
 
-@bp.post("/w/<ticket>/follow/<aid>/return")
+@bp.post("/<aid>/return")
 def give_back(aid: str):
     a = _own(aid)
-    worker._check(request.form.get("csrf_token"), "task", a.id)
+    tickets.check_token(request.form.get("csrf_token"), "task", a.id)
     allocation.give_back(db.session(), a.id, g.worker.id)
     return redirect(url_for("worker.home"), 303)
 
@@ -435,7 +436,8 @@ def _finish(a: Assignment, walk: Walk, stopped_by: str, *, client_ts: int | None
 
     steps = [{"n": st.n, "action": st.action, "action_name": ACTION_NAMES[st.action], "from_node": st.from_node,
               "to_node": st.to_node, "heading_before": round(st.heading_before, 3),
-              "heading_after": round(st.heading_after, 3), "length_m": round(st.length_m, 3), "t_s": st.t_s, "server_at": st.server_at.isoformat().replace("+00:00", "Z"),
+              "heading_after": round(st.heading_after, 3), "length_m": round(st.length_m, 3), "t_s": st.t_s,
+              "server_at": st.server_at.isoformat().replace("+00:00", "Z"),
               "client_ts_ms": st.client_ts_ms, "imagery": seen(st.to_node, st.heading_after)} for st in walk.steps]
     if stopped_by == "worker":
         steps.append({"n": walk.n, "action": STOP, "action_name": "stop", "from_node": walk.node, "to_node": walk.node,
@@ -450,7 +452,7 @@ def _finish(a: Assignment, walk: Walk, stopped_by: str, *, client_ts: int | None
         "lease_no": a.lease_count, "metrics": metrics,
         # The move that would have gone past the budget (not made), when that ended the walk.
         "refused_action": refused, "refused_t_s": t_stop if refused is not None else None,
-        "view_drags": worker._int(request.form.get("view_drags"), None, hi=10**6),
+        "view_drags": clamp_int(request.form.get("view_drags"), None, hi=10**6),
     }
     time_s = max(0.0, (now - start).total_seconds())
     t = [st.t_s for st in walk.steps] + ([t_stop] if stopped_by == "worker" else [])
@@ -573,8 +575,6 @@ def walk_figure(s, sub: Submission) -> dict | None:
 
 def dashboard_follow(s) -> dict:
     """The dashboard's follow figures: the Human row (rejected walks left out) and the flagged descriptions."""
-    from .navigation import human_row
-
     # Only the JSON members it needs: a walk's answer carries its whole trajectory and
     # every step, which the database need not send for each of thousands of walks.
     rows = s.execute(sa.select(Submission.source, Submission.answer["metrics"], Item.payload["level"])

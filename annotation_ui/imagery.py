@@ -26,6 +26,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import pandas as pd
+
+from pipeline.panoramas import render as pano_render
+from pipeline.panoramas.base import PanoRequest
+
 log = logging.getLogger(__name__)
 
 ON_DEMAND_DIR = "on_demand"
@@ -40,8 +45,6 @@ class NodeImage:
 
 
 def _index_rows(path: Path, source: str) -> dict[int, list[NodeImage]]:
-    import pandas as pd
-
     out: dict[int, list[NodeImage]] = {}
     if not path.exists():
         return out
@@ -117,16 +120,12 @@ class RegionImagery:
             raise FileNotFoundError(msg)
         from PIL import Image
 
-        from pipeline.panoramas.base import PanoRequest
-
         with self._lock:  # one render at a time per process: the scene is shared and numba is not re-entrant
             if target.is_file():
                 return target
             if self._renderer is None:
-                from pipeline.panoramas.render import RenderProvider
-
                 w = int(self.settings.get("width") or 1024)
-                self._renderer = RenderProvider(self.root / "graph", width=w, height=w // 2)
+                self._renderer = pano_render.RenderProvider(self.root / "graph", width=w, height=w // 2)
             t0 = time.perf_counter()
             res = self._renderer.fetch(PanoRequest(int(node), float(lat), float(lon), 0.0))
             if res.status != "found" or res.image is None:

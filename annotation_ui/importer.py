@@ -14,6 +14,7 @@ Import is idempotent: items are keyed by (region, kind, key).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import re
@@ -22,10 +23,15 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pandas as pd
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from .models import Assignment, Batch, Item, Region, utcnow
+from navigation.release import load_release
+from pipeline.curate import assemble_instruction
+
+from .models import Assignment, Batch, Item, Region, Submission, utcnow
+from .navigation import GraphMissingError, region_graph
 
 log = logging.getLogger(__name__)
 
@@ -209,8 +215,6 @@ def check_region_files(data_dir: str | Path, region: str) -> Path:
 
 def _jsonl_records(path: Path, remedy: str) -> list[tuple[int, object]]:
     """Read a JSONL artifact as ``(line number, value)``; a bad line is an ImportFilesError naming file and line."""
-    import json
-
     out = []
     try:
         with open(path, encoding="utf-8") as fh:
@@ -232,8 +236,6 @@ def _jsonl_records(path: Path, remedy: str) -> list[tuple[int, object]]:
 
 def _read_parquet(path: Path, columns: tuple[str, ...], remedy: str):
     """Read a Parquet artifact that must have ``columns``; anything else is an ImportFilesError naming the file."""
-    import pandas as pd
-
     try:
         df = pd.read_parquet(path)
     except Exception as e:  # pyarrow raises its own (ArrowInvalid, ...) for a file that is not Parquet
@@ -321,15 +323,14 @@ def read_region(data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -
     if tasks_path.exists():
         for line, t in _jsonl_records(tasks_path, "regenerate it (the pairs stage: make pairs)"):
             _check_pair(t, f"{str(tasks_path)!r} line {line}")
-            payload = {k: t.get(k) for k in ("pair_id", "image_a", "image_b", "path_a", "path_b", "unit", "criteria", "left")}
+            keys = ("pair_id", "image_a", "image_b", "path_a", "path_b", "unit", "criteria", "left")
+            payload = {k: t.get(k) for k in keys}
             payload["left"] = payload["left"] if payload["left"] in ("a", "b") else "a"
             payload["region"] = t.get("region") or region
             gold = t.get("gold")
             out.pairs.append((t["pair_id"], payload, gold if gold in ("a", "b", "tie") else None))
 
     if lm_path.exists():
-        import pandas as pd
-
         nodes_path = root / "graph" / "nodes.parquet"
         index_path = root / "panos" / "index.parquet"
         for p in (nodes_path, index_path):
@@ -440,7 +441,8 @@ def publish(s: Session, *, region: str, kind: str, workers_per_item: int, reward
             # ranking loop's statements are prepared (and their generic plans chosen) on the
             # first answers, which come at once after a publish.
             s.execute(sa.text("ANALYZE items, assignments"))
-    log.info("Published %s slots of %s items (%s, %s workers per item).", f"{len(rows):,}", f"{len(counts):,}", kind, workers_per_item)
+    log.info("Published %s slots of %s items (%s, %s workers per item).", f"{len(rows):,}", f"{len(counts):,}", kind,
+             workers_per_item)
     return batch, len(rows)
 
 
@@ -460,17 +462,17 @@ def gold_from_consensus(s: Session, *, region: str, min_votes: int = 3) -> int:
     this adds gold the crowd itself agrees on, as many crowd pipelines do.
     Returns how many gold pairs were added.
     """
-    from .models import Submission
-
     votes: dict[int, list[str]] = defaultdict(list)
-    for item_id, answer in s.execute(sa.select(Submission.item_id, Submission.answer).join(Item, Item.id == Submission.item_id)
-                                     .where(Item.region == region, Item.kind == "rank", Submission.review == "approved")):
+    approved = (sa.select(Submission.item_id, Submission.answer).join(Item, Item.id == Submission.item_id)
+                .where(Item.region == region, Item.kind == "rank", Submission.review == "approved"))
+    for item_id, answer in s.execute(approved):
         votes[item_id].append((answer or {}).get("winner"))
     added = 0
     for item_id, ws in votes.items():
         if len(ws) >= min_votes and len(set(ws)) == 1 and ws[0] in ("a", "b"):
             item = s.get(Item, item_id)
-            exists = s.scalar(sa.select(Item.id).where(Item.region == region, Item.kind == "qual_rank", Item.key == item.key))
+            exists = s.scalar(sa.select(Item.id).where(Item.region == region, Item.kind == "qual_rank",
+                                                       Item.key == item.key))
             if exists is None:
                 s.add(Item(region=region, kind="qual_rank", key=item.key, payload=dict(item.payload), gold=ws[0]))
                 added += 1
@@ -510,8 +512,6 @@ def exclude_worker(s: Session, item_id: int, worker_id: str, *, kind: str = "fol
 
 def describers_of(s: Session, region: str, route_id: str) -> list[str]:
     """Return the app workers who submitted a description of ``route_id`` (they know the route)."""
-    from .models import Submission
-
     return sorted(set(s.scalars(sa.select(Submission.worker_id).join(Item, Item.id == Submission.item_id)
                                 .where(Item.region == region, Item.kind == "describe", Item.key == route_id))))
 
@@ -556,11 +556,6 @@ def follow_items_from_descriptions(s: Session, *, region: str, data_dir: str | P
     route's nodes (the ground truth, never sent to a page), the start heading and the
     route length. Every worker who described the same route is kept off the item.
     """
-    from pipeline.curate import assemble_instruction
-
-    from .models import Submission
-    from .navigation import GraphMissingError, region_graph
-
     check_region_name(region)
     rep = FollowReport(region=region)
     known = _known_items(s, region, ("follow",))
@@ -611,11 +606,6 @@ def follow_items_from_release(s: Session, release_dir: str | Path, *, region: st
     ``rel-<version>-<record id>``; describers of the record's route known to this
     app are kept off it.
     """
-    from navigation.release import load_release
-
-    from .models import Submission
-    from .navigation import GraphMissingError, region_graph
-
     check_region_name(region)
     rel = load_release(release_dir)
     version = str(rel.manifest.get("version") or Path(release_dir).name)

@@ -1,4 +1,4 @@
-"""Numbers from requests: a bounded ``<int:...>`` URL converter and one parser for form numbers.
+"""Numbers from requests: a bounded ``<int:...>`` URL converter, a parser for form numbers, and a clamp.
 
 Every id and number a request carries is range-checked before it reaches the
 database or arithmetic: an id in a URL that no row can have is a 404 (the
@@ -71,3 +71,17 @@ def parse_int(raw, *, label: str, lo: int, hi: int, default: int | None = None) 
 def form_int(name: str, *, label: str, lo: int, hi: int, default: int | None = None) -> int:
     """``parse_int`` of the posted form field ``name`` (a 400 naming ``label`` when it is not right)."""
     return parse_int(request.form.get(name), label=label, lo=lo, hi=hi, default=default)
+
+
+def clamp_int(value, default: int | None = None, *, lo: int = 0, hi: int = 10**9) -> int | None:
+    """Return ``value`` as a whole number clamped to ``lo .. hi``; ``default`` when it is not one.
+
+    For the counts a task page sends along (keystrokes, paste events, client time,
+    how far along the route): a wrong one is not the worker's fault, so it is
+    never refused, only bounded.
+    """
+    try:
+        v = int(str(value))
+    except (TypeError, ValueError):
+        return default
+    return max(lo, min(hi, v))

@@ -27,7 +27,8 @@ from .platforms.selfhosted import check_worker_id, invite_url, new_invite_id
 _LOCK = threading.Lock()
 
 
-def issue(s: Session, base_url: str, worker_id: str, *, max_age_s: int | None = None, note: str | None = None) -> tuple[str, str]:
+def issue(s: Session, base_url: str, worker_id: str, *, max_age_s: int | None = None,
+          note: str | None = None) -> tuple[str, str]:
     """Record a new invite for ``worker_id`` and return ``(invite id, link)``. The caller commits."""
     check_worker_id(worker_id)
     cfg = current_app.config

@@ -1,8 +1,9 @@
 """The street graph a follower walks on, and the metrics a walk is scored with.
 
-This module is the app's only contact with ``navigation.env`` (the paper's action
-space) and ``navigation.evaluate`` (NE, SR, SPL, nDTW, SDTW, TC, SPD, SED), so
-humans and models move and are scored by the same code.
+This module is the app's only contact with ``navigation.graph`` (the project's
+one street graph), ``navigation.env`` (the paper's action space) and
+``navigation.evaluate`` (NE, SR, SPL, nDTW, SDTW, TC, SPD, SED), so humans and
+models move and are scored by the same code, on the same graph.
 
 Actions are the paper's nine (section 4): ``i = 0..7`` moves towards
 ``i * 45`` degrees *relative to the agent's heading* (0 = straight on, 2 = right,
@@ -13,11 +14,18 @@ node along it; the new heading is that road's bearing.
 
 from __future__ import annotations
 
+import itertools
 import threading
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
+
+from navigation.env import GraphEnv, State
+from navigation.evaluate import score_episode
+from navigation.graph import Graph
 
 N_MOVES = 8
 STOP = 8
@@ -37,63 +45,64 @@ class Move:
     moved: bool
 
 
-# -- the contact points with navigation.env / navigation.evaluate --------------------
-def _build(nodes, edges):
-    """Return ``(env, graph)``: the paper's relative-action environment on one shared graph."""
-    from navigation.env import Graph, GraphEnv
+class EdgeLengths(Mapping):
+    """``(u, v) -> length_m`` of every edge of a :class:`navigation.graph.Graph`: a view of its CSR arrays, no copy."""
 
-    graph = Graph(nodes, edges)
-    return GraphEnv(graph, mode="relative", no_road="nearest"), graph
+    def __init__(self, graph: Graph):
+        self._graph = graph
 
+    def __getitem__(self, edge: tuple[int, int]) -> float:
+        a, b = (int(x) for x in edge)
+        g = self._graph
+        k = g.edge_index(a, b) if 0 <= a < g.n and 0 <= b < g.n else -1
+        if k < 0:
+            raise KeyError(edge)
+        return float(g.weights[k])
 
-def _env_step(env, node: int, heading_deg: float, action: int) -> tuple[int, float]:
-    """One move in ``navigation.env``: relative action -> (next node, new heading)."""
-    from navigation.env import State
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        g = self._graph
+        return zip(np.repeat(np.arange(g.n), np.diff(g.indptr)).tolist(), g.indices.tolist())
 
-    state, _ = env.step(State(int(node), float(heading_deg)), int(action))
-    return int(state.node), float(state.heading_deg)
-
-
-def _score(graph, gold: list[int], pred: list[int], threshold_m: float, extra: float) -> dict:
-    """Score one walk with ``navigation.evaluate`` (the metrics the models are scored with)."""
-    from navigation.evaluate import score_episode
-
-    return score_episode(graph, list(gold), list(pred), threshold_m=threshold_m, extra=extra)
+    def __len__(self) -> int:
+        return int(self._graph.indices.size)
 
 
 class RegionGraph:
-    """A region's directed street graph: stepping, road bearings, lengths and scoring."""
+    """A region's directed street graph: stepping, road bearings, lengths and scoring.
+
+    A thin front of the project's one graph, :class:`navigation.graph.Graph`
+    (``graph``), and the paper's relative-action environment on it (``env``):
+    humans step and are scored by the same code as the models.
+    """
 
     def __init__(self, nodes, edges):
-        nodes = nodes.sort_values("node_id").reset_index(drop=True)
-        self.lat = nodes["lat"].to_numpy(dtype=float)
-        self.lon = nodes["lon"].to_numpy(dtype=float)
-        self.n_nodes = len(nodes)
-        self.env, self.graph = _build(nodes, edges)
-        self.out: dict[int, list[tuple[int, float]]] = {}
-        self.length: dict[tuple[int, int], float] = {}
-        for a, b, h, w in zip(edges["u"].to_numpy(dtype=np.int64).tolist(), edges["v"].to_numpy(dtype=np.int64).tolist(),
-                              edges["bearing_deg"].to_numpy(dtype=float).tolist(),
-                              edges["length_m"].to_numpy(dtype=float).tolist()):
-            self.out.setdefault(a, []).append((b, h % 360.0))
-            self.length[(a, b)] = w
+        self.graph = Graph(nodes, edges)
+        self.env = GraphEnv(self.graph, mode="relative", no_road="nearest")
+        #: Node coordinates, indexed by node id.
+        self.lat, self.lon = self.graph.lat, self.graph.lon
+        self.n_nodes = self.graph.n
+        #: ``(u, v) -> length_m`` of every edge.
+        self.length = EdgeLengths(self.graph)
 
     def has_node(self, node: int) -> bool:
         return 0 <= int(node) < self.n_nodes
 
     def roads(self, node: int) -> list[tuple[int, float]]:
         """Return ``(next node, bearing)`` of every road leaving ``node``."""
-        return list(self.out.get(int(node), []))
+        if not self.has_node(node):
+            return []
+        return [(v, b) for v, b, _ in self.graph.out_edges(int(node))]
 
     def step(self, node: int, heading_deg: float, action: int) -> Move:
         """Apply a moving action (0..7, relative to the heading); a dead end leaves the agent in place."""
         if isinstance(action, bool) or not 0 <= int(action) < N_MOVES:
             msg = f"A moving action is 0..{N_MOVES - 1}, got {action!r}."
             raise ValueError(msg)
-        nxt, heading = _env_step(self.env, node, heading_deg, int(action))
-        if nxt == int(node):
+        k = self.env.edge_for(State(int(node), float(heading_deg)), int(action))
+        if k < 0 or int(self.graph.indices[k]) == int(node):
             return Move(int(node), float(heading_deg), 0.0, False)
-        return Move(nxt, heading % 360.0, self.length.get((int(node), nxt), 0.0), True)
+        return Move(int(self.graph.indices[k]), float(self.graph.bearings[k]) % 360.0, float(self.graph.weights[k]),
+                    True)
 
     def moves(self, node: int, heading_deg: float) -> list[dict]:
         """For each of the 8 moving actions: where it leads (relative bearing of the road taken), or None."""
@@ -105,10 +114,12 @@ class RegionGraph:
         return out
 
     def path_length(self, nodes: list[int]) -> float:
-        return float(sum(self.length.get((a, b), 0.0) for a, b in zip(nodes, nodes[1:]) if a != b))
+        """Return the length in metres of a node path; a stay or a step that is no edge adds nothing."""
+        return float(sum(self.length.get((a, b), 0.0) for a, b in itertools.pairwise(nodes) if a != b))
 
     def score(self, gold: list[int], pred: list[int], *, threshold_m: float = 100.0, extra: float = 0.3) -> dict:
-        return _score(self.graph, gold, pred, threshold_m, extra)
+        """Score one walk with ``navigation.evaluate`` (the metrics the models are scored with)."""
+        return score_episode(self.graph, list(gold), list(pred), threshold_m=threshold_m, extra=extra)
 
 
 _CACHE: dict[tuple[str, float, float], RegionGraph] = {}
@@ -117,8 +128,6 @@ _LOCK = threading.Lock()
 
 def region_graph(data_dir: str | Path, region: str) -> RegionGraph:
     """Load ``data/<region>/graph`` once per process (reloaded when the files change)."""
-    import pandas as pd
-
     g = Path(data_dir) / region / "graph"
     nodes_path, edges_path = g / "nodes.parquet", g / "edges.parquet"
     if not nodes_path.exists() or not edges_path.exists():

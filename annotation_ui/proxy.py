@@ -137,14 +137,14 @@ def parse_hsts_max_age(raw) -> int:
 
 
 def check_settings(config) -> None:
-    """Check ``TRUSTED_PROXIES``, ``TRUSTED_PROXY_HOPS`` and ``HSTS_MAX_AGE_S``; raise ``SettingsError`` naming a bad one."""
+    """Check ``TRUSTED_PROXIES``, ``TRUSTED_PROXY_HOPS`` and ``HSTS_MAX_AGE_S``; a bad one raises ``SettingsError``."""
     parse_trusted_proxies(config.get("TRUSTED_PROXIES"))
     parse_hops(config.get("TRUSTED_PROXY_HOPS", 1))
     parse_hsts_max_age(config.get("HSTS_MAX_AGE_S"))
 
 
 def install(app) -> None:
-    """Wrap ``app.wsgi_app`` per the app's ``TRUSTED_PROXIES`` (nothing when empty); raise ``SettingsError`` on a bad setting."""
+    """Wrap ``app.wsgi_app`` per ``TRUSTED_PROXIES`` (nothing when empty); a bad setting raises ``SettingsError``."""
     trusted = parse_trusted_proxies(app.config.get("TRUSTED_PROXIES"))
     hops = parse_hops(app.config.get("TRUSTED_PROXY_HOPS", 1))
     if trusted:

@@ -166,7 +166,8 @@ def check_texts(fields: Sequence[tuple[str, str, str]], *, max_chars: int, min_w
             errors[name] = f"Please describe {label}."
             continue
         if len(text) > max_chars:
-            errors[name] = f"{label[0].upper() + label[1:]} is too long ({len(text):,} characters; at most {max_chars:,})."
+            errors[name] = (f"{label[0].upper() + label[1:]} is too long ({len(text):,} characters; "
+                            f"at most {max_chars:,}).")
             continue
         bad = bad_characters(text)
         if bad:
@@ -212,10 +213,12 @@ def signals_for(kind: str, *, time_s: float, keystrokes: int | None, paste_event
         sig["paste_events"] = paste_events
         sig["pasted"] = bool(paste_events)
         # Far fewer keys than characters and no paste: text arrived some other way (autofill, a script).
-        sig["few_keystrokes"] = bool(keystrokes is not None and chars > 20 and keystrokes < 0.5 * chars and not paste_events)
-        sig["street_names"] = sorted({n for t in list(answer.get("landmarks") or []) + list(answer.get("directions") or [])
-                                      for n in street_names_in(t, patterns)})
-        sig["no_direction_words"] = [i + 1 for i, d in enumerate(answer.get("directions") or []) if not mentions_direction(d)]
+        sig["few_keystrokes"] = bool(keystrokes is not None and chars > 20 and keystrokes < 0.5 * chars
+                                     and not paste_events)
+        texts = list(answer.get("landmarks") or []) + list(answer.get("directions") or [])
+        sig["street_names"] = sorted({n for t in texts for n in street_names_in(t, patterns)})
+        sig["no_direction_words"] = [i + 1 for i, d in enumerate(answer.get("directions") or [])
+                                     if not mentions_direction(d)]
     sig["flagged"] = bool(sig["fast"] or sig.get("pasted") or sig.get("few_keystrokes") or sig.get("street_names"))
     return sig
 

@@ -86,7 +86,8 @@ def reconcile(s: Session, platform: str, client: Reconciler, task_ids: list[str]
             sig["platform"], sig["flagged"] = outcome, True
             sub.signals = sig  # a new dict, so the JSON column is written
             flagged += 1
-    log.info("Reconciled %s stored %s answers with %s task(s): %s matched, %s flagged, %s on %s without a stored answer",
+    log.info("Reconciled %s stored %s answers with %s task(s): %s matched, %s flagged, "
+             "%s on %s without a stored answer",
              f"{len(local):,}", platform, f"{len(task_ids):,}", f"{len(out.get('matched', [])):,}", f"{flagged:,}",
              f"{len(out.get('not_local', [])):,}", platform)
     return out

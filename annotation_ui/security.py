@@ -21,16 +21,22 @@ import hashlib
 import hmac
 import logging
 import math
+import os
 import re
 import secrets
 import time
+from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import sqlalchemy as sa
-from flask import abort, current_app, g, redirect, request, session, url_for
+from flask import abort, current_app, g, has_request_context, redirect, request, session, url_for
 from flask.sessions import NullSession, SecureCookieSessionInterface
 from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from sqlalchemy.exc import IntegrityError
+
+from . import db
+from .models import AdminAccount, LoginThrottle
 
 TICKET_SALT = "talk2nav.ticket.v1"
 CSRF_SALT = "talk2nav.csrf.v1"
@@ -81,7 +87,7 @@ def csrf_token(purpose: str, bound_to: str, worker: str, **carried: Any) -> str:
 
 
 def check_csrf(token: str | None, purpose: str, bound_to: str, worker: str) -> dict[str, Any]:
-    """Return the token's data, or raise ``CSRFError`` unless it was made for exactly this purpose, object and worker."""
+    """Return the token's data; raise ``CSRFError`` unless it was made for exactly this purpose, object and worker."""
     if not token or len(token) > 1024:
         raise CSRFError("missing")
     try:
@@ -128,9 +134,6 @@ def admin_generation(s) -> int:
     older generation is void. The row lives in the database, so every app process
     (every gunicorn worker) sees a sign-out or a new password at once.
     """
-    from . import db
-    from .models import AdminAccount
-
     fp = _password_fingerprint()
     for _ in range(3):
         row = s.get(AdminAccount, ADMIN_ACCOUNT, populate_existing=True)
@@ -154,9 +157,6 @@ def admin_generation(s) -> int:
 
 def end_admin_sessions(s) -> None:
     """Sign out every copy of every admin session cookie (moves the generation on)."""
-    from . import db
-    from .models import AdminAccount
-
     admin_generation(s)  # make sure the row exists
     db.begin_write(s)
     s.execute(sa.update(AdminAccount).where(AdminAccount.name == ADMIN_ACCOUNT)
@@ -180,8 +180,6 @@ def admin_signed_in() -> bool:
     """
     if "t2n_admin" in g:
         return g.t2n_admin
-    from . import db
-
     ok = False
     gen, seen = session.get("admin"), session.get("seen")
     if isinstance(gen, int) and not isinstance(gen, bool) and isinstance(seen, int):
@@ -220,8 +218,6 @@ def _throttle_keys() -> list[tuple[str, str]]:
 
 def admin_login_wait_s(s) -> int:
     """Return the seconds this client must wait before the next admin sign-in is checked (0: now)."""
-    from .models import LoginThrottle
-
     keys = [k for _, k in _throttle_keys()]
     rows = s.execute(sa.select(LoginThrottle.next_allowed_at).where(LoginThrottle.key.in_(keys))).scalars().all()
     s.rollback()
@@ -232,9 +228,6 @@ def admin_login_wait_s(s) -> int:
 
 def record_admin_login_failure(s) -> None:
     """Count a wrong password for the account and for the client address; the waits grow with each."""
-    from . import db
-    from .models import LoginThrottle
-
     now = _now()
     forget = now - dt.timedelta(seconds=int(current_app.config["ADMIN_LOGIN_FORGET_S"]))
     db.begin_write(s)
@@ -254,9 +247,6 @@ def record_admin_login_failure(s) -> None:
 
 def clear_admin_login_failures(s) -> None:
     """A right password: forget this address's failures and the account's."""
-    from . import db
-    from .models import LoginThrottle
-
     db.begin_write(s)
     s.execute(sa.delete(LoginThrottle).where(LoginThrottle.key.in_([k for _, k in _throttle_keys()])))
     s.commit()
@@ -322,9 +312,10 @@ class AdminSessions(SecureCookieSessionInterface):
         return super().open_session(app, request)
 
     def get_cookie_secure(self, app) -> bool:
-        """``Secure`` on every HTTPS request (behind a trusted proxy: X-Forwarded-Proto), always with SESSION_COOKIE_SECURE."""
-        from flask import has_request_context
+        """``Secure`` on every HTTPS request (X-Forwarded-Proto behind a trusted proxy), or always by setting.
 
+        The setting is ``SESSION_COOKIE_SECURE``.
+        """
         return bool(app.config.get("SESSION_COOKIE_SECURE")) or (has_request_context() and request.is_secure)
 
 
@@ -343,8 +334,6 @@ def content_security_policy(config, platforms=()) -> str:
     img = ["'self'", "data:", "blob:"]
     tile = config.get("TILE_URL")
     if tile:
-        from urllib.parse import urlsplit
-
         parts = urlsplit(tile.replace("{s}", "a"))
         if parts.scheme in ("https", "http") and parts.netloc:
             host = parts.netloc.replace("a.", "*.", 1) if "{s}" in tile else parts.netloc
@@ -428,3 +417,35 @@ class _RedactURLFilter(logging.Filter):
 
 
 redact_url_filter = _RedactURLFilter()
+
+
+# -- the secret key -----------------------------------------------------------------
+def write_secret_key(instance: str | Path) -> Path:
+    """Write a new random secret key to ``<instance>/secret_key`` (mode 600, atomically); return its path."""
+    instance = Path(instance)
+    instance.mkdir(parents=True, exist_ok=True)
+    path = instance / "secret_key"
+    tmp = instance / f".secret_key.{os.getpid()}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(secrets.token_urlsafe(48))
+    os.replace(tmp, path)
+    return path
+
+
+def secret_key_from_instance(instance: Path) -> str:
+    """Read the instance's secret key file, creating it (mode 600) the first time."""
+    path = instance / "secret_key"
+    instance.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        pass
+    else:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(secrets.token_urlsafe(48))
+    key = path.read_text().strip()
+    if not key:
+        msg = f"{str(path)!r} is empty; delete it so a new secret key is made, or set SECRET_KEY."
+        raise RuntimeError(msg)
+    return key

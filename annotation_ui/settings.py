@@ -11,7 +11,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import sqlalchemy as sa
+
 from pipeline.config import DATA_DIR as _PIPELINE_DATA_DIR
+
+from .importer import REGION_RE
 
 DEFAULTS: dict[str, object] = {
     # Where the pipeline's artifacts live (data/<region>/...).
@@ -23,7 +27,8 @@ DEFAULTS: dict[str, object] = {
     "AUTO_MIGRATE": True,
     "HOST": "127.0.0.1",
     "PORT": 5000,
-    # Crowd platforms in use, comma separated: selfhosted, prolific, mturk.
+    # Crowd platforms in use, comma separated: selfhosted, prolific, mturk (the
+    # simulated crowd's platform is in use when SIMULATED_CROWD is on).
     "CROWD_PLATFORMS": "selfhosted",
     # Prolific and MTurk arrivals are checked with the platform's API (PROLIFIC_TOKEN;
     # AWS requester credentials). A platform that cannot check them is OFF unless it
@@ -99,8 +104,11 @@ DEFAULTS: dict[str, object] = {
     "QUAL_MIN_WORDS": 3,
     "QUAL_RETRY_DELAY_S": 3600,
     "QUAL_MAX_ATTEMPTS": 3,
-    # Worker ids with this prefix are the labelled simulated crowd (source = simulated).
-    "SIMULATED_WORKER_PREFIX": "sim-",
+    # The labelled simulated crowd (annotation_ui.simulated) arrives on its own platform,
+    # "simulated" (/start/simulated, tokens signed with SECRET_KEY), and everything it
+    # writes says source = simulated. Off: only the demo's pass-through run and the
+    # tests that use it switch it on; never for a real crowd.
+    "SIMULATED_CROWD": False,
     # Admin: ADMIN_PASSWORD comes from the environment; unset, admin login is disabled.
     "ADMIN_PASSWORD": None,
     # Wrong admin passwords are counted in the database (every gunicorn worker shares
@@ -131,6 +139,10 @@ DEFAULTS: dict[str, object] = {
     "HSTS_MAX_AGE_S": 365 * 24 * 3600,
 }
 
+#: The simulated crowd's platform name (``annotation_ui.platforms.simulated``).
+SIMULATED = "simulated"
+
+
 class SettingsError(ValueError):
     """A setting (environment, instance config) is not valid; the message names it and says what to do."""
 
@@ -156,6 +168,7 @@ ENV_VARS: dict[str, type] = {
     "TRUSTED_PROXIES": str,
     "TRUSTED_PROXY_HOPS": int,
     "HSTS_MAX_AGE_S": int,
+    "SIMULATED_CROWD": bool,
 }
 
 
@@ -198,11 +211,9 @@ def validate(config) -> None:
 
     ``REGION`` must be a region folder name (``importer.REGION_RE``: it becomes a path
     under ``DATA_DIR``), ``PORT`` a port, ``DATABASE_URL`` (when set) a URL SQLAlchemy
-    can open, ``CROWD_PLATFORMS`` known platforms. Nothing is created. The message
-    never repeats ``DATABASE_URL`` (it may hold a password).
+    can open, ``CROWD_PLATFORMS`` known platforms, ``SIMULATED_CROWD`` True or False.
+    Nothing is created. The message never repeats ``DATABASE_URL`` (it may hold a password).
     """
-    from .importer import REGION_RE
-
     region = config.get("REGION")
     if not isinstance(region, str) or not REGION_RE.fullmatch(region):
         msg = (f"REGION {region!r} is not a valid region name: use 1-64 lower-case letters, digits, '-' and '_' "
@@ -215,8 +226,6 @@ def validate(config) -> None:
         raise SettingsError(f"PORT must be a port number from 1 to 65535, got {config.get('PORT')!r}.")
     url = config.get("DATABASE_URL")
     if url:
-        import sqlalchemy as sa
-
         hint = "set it like sqlite:////path/to/annotations.db or postgresql+psycopg://user:password@host/dbname"
         try:
             u = sa.engine.make_url(url)
@@ -231,19 +240,32 @@ def validate(config) -> None:
         except ImportError as e:
             raise SettingsError(f"DATABASE_URL needs the {u.drivername!r} driver, which is not installed; "
                                 f"install it or {hint}.") from e
+    if not isinstance(config.get("SIMULATED_CROWD", False), bool):
+        msg = (f"SIMULATED_CROWD must be True or False, got {config.get('SIMULATED_CROWD')!r}; it switches on the "
+               "labelled simulated crowd (the offline demo and the tests), so leave it False for a real crowd.")
+        raise SettingsError(msg)
     platforms_in_use(config)
 
 
 def platforms_in_use(config) -> tuple[str, ...]:
-    """Return the crowd platforms the config enables, in a stable order."""
+    """Return the crowd platforms the config enables, in a stable order.
+
+    The simulated crowd's platform comes last, and only when ``SIMULATED_CROWD`` is
+    ``True``: ``CROWD_PLATFORMS`` cannot switch it on.
+    """
     raw = config.get("CROWD_PLATFORMS") or "selfhosted"
     if isinstance(raw, str):
         names = [p.strip().lower() for p in raw.split(",") if p.strip()]
     else:
         names = [str(p).strip().lower() for p in raw]
     known = ("selfhosted", "prolific", "mturk")
-    bad = [n for n in names if n not in known]
+    simulated = config.get("SIMULATED_CROWD") is True
+    bad = [n for n in names if n not in known and not (n == SIMULATED and simulated)]
+    if SIMULATED in bad:
+        msg = (f"CROWD_PLATFORMS names {SIMULATED!r}, the labelled simulated crowd; only SIMULATED_CROWD = True "
+               "switches it on (the offline demo and the tests), never for a real crowd.")
+        raise SettingsError(msg)
     if bad:
         msg = f"CROWD_PLATFORMS names unknown platforms {bad!r}; choose from {list(known)!r}."
         raise SettingsError(msg)
-    return tuple(n for n in known if n in names)
+    return tuple(n for n in known if n in names) + ((SIMULATED,) if simulated else ())

@@ -41,8 +41,8 @@ import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from navigation import env, evaluate  # noqa: E402
 from core.geo import LocalProjection  # noqa: E402
+from navigation import env, evaluate  # noqa: E402
 
 
 def grid_city(n: int = 209, spacing_m: float = 20.0) -> env.Graph:

@@ -40,12 +40,14 @@ class _Remote:
 
 def fetch_all(srv, n: int, workers: int, size: int, cache_dir: Path) -> tuple[float, int, float]:
     """Download images 0..n-1; return (wall seconds, bytes, client CPU seconds)."""
-    client = HttpClient(HttpSettings(timeout_s=10, max_retries=3, backoff_base_s=0.05, rate_per_s=-1), secrets=[srv.api_key])
+    settings = HttpSettings(timeout_s=10, max_retries=3, backoff_base_s=0.05, rate_per_s=-1)
+    client = HttpClient(settings, secrets=[srv.api_key])
     cache = RawCache(cache_dir)
     url = f"{srv.url}/maps/api/streetview"
 
     def one(i: int) -> int:
-        params = {"size": f"{size}x{size}", "pano": "P1", "heading": str(i), "pitch": "0", "fov": "90", "key": srv.api_key}
+        params = {"size": f"{size}x{size}", "pano": "P1", "heading": str(i), "pitch": "0", "fov": "90",
+                  "key": srv.api_key}
         return len(client.get_image(url, params=params, cache=cache, cache_key=f"bench:{i}"))
 
     total = 0
@@ -99,12 +101,16 @@ def main(argv: list[str] | None = None) -> int:
         "client_cpu_ms_per_image": round(1000 * (seq_cpu + par_cpu) / (2 * args.n), 2),
         "cpu_count": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
     }
-    print(f"Fetching {args.n} images ({res['image_bytes_mean']:,} bytes each) with {args.latency_ms:g} ms injected latency:\n")
+    print(f"Fetching {args.n} images ({res['image_bytes_mean']:,} bytes each) "
+          f"with {args.latency_ms:g} ms injected latency:\n")
     print("| mode | workers | seconds | images/s | ideal images/s | % of ideal |")
     print("|---|---:|---:|---:|---:|---:|")
-    print(f"| sequential | 1 | {seq_s:.2f} | {seq_rate:.1f} | {ideal_seq:.0f} | {100 * seq_rate / ideal_seq:.0f}% |")
-    print(f"| concurrent | {args.workers} | {par_s:.2f} | {par_rate:.1f} | {ideal_par:.0f} | {100 * par_rate / ideal_par:.0f}% |")
-    print(f"\nspeed-up {res['speedup']:.1f}x (goal >= 10x); {100 * res['fraction_of_ideal']:.0f}% of ideal (goal >= 80%)")
+    print(f"| sequential | 1 | {seq_s:.2f} | {seq_rate:.1f} | {ideal_seq:.0f} "
+          f"| {100 * seq_rate / ideal_seq:.0f}% |")
+    print(f"| concurrent | {args.workers} | {par_s:.2f} | {par_rate:.1f} | {ideal_par:.0f} "
+          f"| {100 * par_rate / ideal_par:.0f}% |")
+    print(f"\nspeed-up {res['speedup']:.1f}x (goal >= 10x); "
+          f"{100 * res['fraction_of_ideal']:.0f}% of ideal (goal >= 80%)")
     print(
         f"client CPU {res['client_cpu_ms_per_image']:.1f} ms per image (request, verify, cache write); "
         f"{res['cpu_count']} CPUs, load average {res['load_avg_1m']:.1f} during the run"

@@ -2,7 +2,8 @@
 
 Usage::
 
-    BENCH_PG_URL=postgresql+psycopg://... .venv/bin/python bench/import_speed.py [--pairs 20000] [--routes 240] [--repeat 3]
+    BENCH_PG_URL=postgresql+psycopg://... .venv/bin/python bench/import_speed.py \
+        [--pairs 20000] [--routes 240] [--repeat 3]
 
 Generates the region of ``bench/load.py`` (``--pairs`` ranking pairs, ``--routes``
 routes, small JPEGs), then times ``prepare_db`` (Alembic schema, import of every

@@ -41,6 +41,7 @@ drops and recreates that database's ``public`` schema, so point it at a scratch 
 from __future__ import annotations
 
 import argparse
+import functools
 import io
 import json
 import multiprocessing as mp
@@ -276,7 +277,7 @@ def _loadavg() -> list[float] | None:
 
 def _anchor_clients(args) -> dict:
     base_url, names, t_start, t_end, warm_s = args
-    from annotation_ui.simulate import SimWorker
+    from annotation_ui.simulated.client import SimWorker
 
     out = {"pairs": 0, "pairs_in_window": 0, "keys": [], "lat": [], "errors": 0}
     lock = threading.Lock()
@@ -309,11 +310,7 @@ def _anchor_clients(args) -> dict:
             n += 1
         w.close()
 
-    threads = [threading.Thread(target=loop, args=(nm,)) for nm in names]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    _start_and_join([threading.Thread(target=loop, args=(nm,)) for nm in names])
     out["client_cpu_s"] = time.process_time() - cpu0
     return out
 
@@ -322,10 +319,48 @@ class _WindowClosed(Exception):
     """Raised in a paced worker's pause that would end after the measuring window."""
 
 
+def _crowd_pause(rng: random.Random, rush: bool, t_end: float, what: str) -> None:
+    """A paced worker's pause before answering ``what``, as a person reads and decides."""
+    lo, hi = (2.0, 5.0) if what == "rank" else (1.0, 3.0)
+    pause = rng.uniform(lo, hi)
+    if rush:  # the old ending: cut the pause short and finish the task at once
+        time.sleep(min(pause, max(0.0, t_end - time.time())))
+        return
+    if time.time() + pause > t_end:
+        # The window closes during this pause: the person leaves here. (Cutting the
+        # pause short instead sent every worker's remaining requests at once.)
+        time.sleep(max(0.0, t_end - time.time()))
+        raise _WindowClosed
+    time.sleep(pause)
+
+
+def _tally(out: dict, lock: threading.Lock, res: str, in_window: bool = False, error: Exception | None = None) -> None:
+    """Count one task's outcome: a failed request (the first few messages kept), a stored answer or a lost lease."""
+    with lock:
+        if error is not None:
+            out["errors"] += 1
+            if len(out["error_msgs"]) < 5:
+                out["error_msgs"].append(str(error))
+        elif res == "stored":
+            out["pairs"] += 1
+            if in_window:
+                out["pairs_in_window"] += 1
+        elif res == "lost":
+            out["lost"] += 1
+
+
+def _start_and_join(threads: list[threading.Thread]) -> None:
+    """Start every thread, then wait for all of them."""
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
 def _app_clients(args) -> dict:
     """Closed-loop (saturation) or paced (crowd) simulated workers; returns counts and latencies."""
     base_url, idents, t_start, t_end, warm_s, mode, graph_dir, seed, rush = args
-    from annotation_ui.simulate import CrowdHTTPError, SimWorker
+    from annotation_ui.simulated.client import CrowdHTTPError, SimWorker
 
     out = {"pairs": 0, "pairs_in_window": 0, "stored": {"rank": [], "describe": []}, "lat": {}, "errors": 0,
            "error_msgs": [], "replays": 0, "replay_bad": 0, "lost": 0}
@@ -340,21 +375,7 @@ def _app_clients(args) -> dict:
         def record(label, seconds, status):
             lat.setdefault(label, []).append(seconds)
 
-        if mode == "crowd":
-            def think(what):
-                lo, hi = (2.0, 5.0) if what == "rank" else (1.0, 3.0)
-                pause = rng.uniform(lo, hi)
-                if rush:  # the old ending: cut the pause short and finish the task at once
-                    time.sleep(min(pause, max(0.0, t_end - time.time())))
-                    return
-                if time.time() + pause > t_end:
-                    # The window closes during this pause: the person leaves here. (Cutting the
-                    # pause short instead sent every worker's remaining requests at once.)
-                    time.sleep(max(0.0, t_end - time.time()))
-                    raise _WindowClosed
-                time.sleep(pause)
-        else:
-            think = None
+        think = functools.partial(_crowd_pause, rng, rush, t_end) if mode == "crowd" else None
         w = SimWorker(base_url, worker_id, seed=seed, graph_dir=graph_dir, record=record, think=think,
                       fetch_media=(mode == "crowd"), cache_media=True)
         w.ticket = ticket
@@ -368,22 +389,13 @@ def _app_clients(args) -> dict:
             except _WindowClosed:
                 break  # mid-task: nothing was acknowledged, so nothing is counted
             except CrowdHTTPError as e:
-                with lock:
-                    out["errors"] += 1
-                    if len(out["error_msgs"]) < 5:
-                        out["error_msgs"].append(str(e))
+                _tally(out, lock, "error", error=e)
                 time.sleep(0.05)
                 continue
             done = time.time()
             if res == "none":
                 break
-            with lock:
-                if res == "stored":
-                    out["pairs"] += 1
-                    if t_start + warm_s <= done <= t_end:
-                        out["pairs_in_window"] += 1
-                elif res == "lost":
-                    out["lost"] += 1
+            _tally(out, lock, res, in_window=t_start + warm_s <= done <= t_end)
             n += 1
         with lock:
             for k, v in w.stored.items():
@@ -401,10 +413,7 @@ def _app_clients(args) -> dict:
     probe = threading.Thread(target=_lag_probe, args=(done, out), daemon=True) if mode == "crowd" else None
     if probe is not None:
         probe.start()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    _start_and_join(threads)
     done.set()
     if probe is not None:
         probe.join()
@@ -427,8 +436,8 @@ def _lag_probe(done: threading.Event, out: dict, period_s: float = 0.01) -> None
 
 
 def _merge(results: list[dict]) -> dict:
-    out = {"pairs": 0, "pairs_in_window": 0, "errors": 0, "client_cpu_s": 0.0, "lat": {}, "stored": {"rank": [], "describe": []},
-           "keys": [], "replays": 0, "replay_bad": 0, "lost": 0, "error_msgs": [], "client_lag": []}
+    out = {"pairs": 0, "pairs_in_window": 0, "errors": 0, "client_cpu_s": 0.0, "stored": {"rank": [], "describe": []},
+           "lat": {}, "keys": [], "replays": 0, "replay_bad": 0, "lost": 0, "error_msgs": [], "client_lag": []}
     for r in results:
         for k in ("pairs", "pairs_in_window", "errors", "replays", "replay_bad", "lost", "client_cpu_s"):
             out[k] += r.get(k, 0)
@@ -488,7 +497,7 @@ def sign_in(base_url: str, n: int, *, prefix: str, graph_dir: Path, seed: int) -
     from concurrent.futures import ThreadPoolExecutor
 
     from annotation_ui.platforms.selfhosted import make_invite_token
-    from annotation_ui.simulate import SimWorker
+    from annotation_ui.simulated.client import SimWorker
 
     def one(i):
         w = SimWorker(base_url, f"{prefix}{i:04d}", seed=seed, graph_dir=graph_dir, fetch_media=False)
@@ -658,10 +667,10 @@ def crowd(args, ctx, data_dir: Path, db_url: str, tmp: Path, label: str) -> dict
                "latency_all": _percentiles(all_lat), "latency_pages_and_posts": _percentiles(pages),
                "latency": {k: _percentiles(v) for k, v in sorted(r["lat"].items())},
                "db": check_counts(before, after, r["stored"])}
-        print(f"  crowd: {res['requests']:,} requests ({res['requests_per_s']}/s), p95 {res['latency_all'].get('p95_ms')} ms "
-              f"(pages and posts {res['latency_pages_and_posts'].get('p95_ms')} ms; client lag p95 "
-              f"{res['client_lag'].get('p95_ms')} ms); stored {res['stored_rank']:,} "
-              f"rank + {res['stored_describe']:,} routes; errors {r['errors']}; db {res['db']}", flush=True)
+        print(f"  crowd: {res['requests']:,} requests ({res['requests_per_s']}/s), p95 "
+              f"{res['latency_all'].get('p95_ms')} ms (pages and posts {res['latency_pages_and_posts'].get('p95_ms')} "
+              f"ms; client lag p95 {res['client_lag'].get('p95_ms')} ms); stored {res['stored_rank']:,} rank + "
+              f"{res['stored_describe']:,} routes; errors {r['errors']}; db {res['db']}", flush=True)
     finally:
         app.stop()
     return res
@@ -701,10 +710,10 @@ def markdown(results: dict) -> str:
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for c in results.get("crowd", []):
         la = c["latency_all"]
-        lines.append(f"| {c['database']} | {c['workers']} | {c['requests_per_s']} | {la.get('p50_ms')} | {la.get('p95_ms')} | "
-                     f"{la.get('p99_ms')} | {c['latency_pages_and_posts'].get('p95_ms')} | {c['stored_rank']:,} | "
-                     f"{c['stored_describe']:,} | {c['db']['lost']} | {c['db']['duplicated']} | {c['errors']} | "
-                     f"{c.get('server_cores_busy', '')} | {c.get('client_cores_busy', '')} | "
+        lines.append(f"| {c['database']} | {c['workers']} | {c['requests_per_s']} | {la.get('p50_ms')} | "
+                     f"{la.get('p95_ms')} | {la.get('p99_ms')} | {c['latency_pages_and_posts'].get('p95_ms')} | "
+                     f"{c['stored_rank']:,} | {c['stored_describe']:,} | {c['db']['lost']} | {c['db']['duplicated']} | "
+                     f"{c['errors']} | {c.get('server_cores_busy', '')} | {c.get('client_cores_busy', '')} | "
                      f"{(c.get('client_lag') or {}).get('p95_ms')} | {c.get('load_average')} |")
     return "\n".join(lines)
 

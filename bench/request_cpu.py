@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             # gunicorn runs from (and imports) that tree
             servers[name] = L.Server("annotation_ui:create_app()", {**env, "PYTHONPATH": str(tree)}, workers=1,
                                      health="/api/health", log_path=tmp / f"{name.replace(' ', '-')}.log", cwd=tree)
-        from annotation_ui.simulate import SimWorker
+        from annotation_ui.simulated.client import SimWorker
 
         ids = L.sign_in(servers["this tree"].base_url, 2, prefix="sim-cpu-", graph_dir=data / "bench" / "graph", seed=0)
         clients = {}

@@ -36,9 +36,15 @@ import logging
 import os
 import sys
 
+import sqlalchemy as sa
+from flask.logging import default_handler
 from gunicorn.glogging import Logger
+from gunicorn.http import wsgi
 
+from annotation_ui import create_app
+from annotation_ui.platforms.base import PlatformConfigError
 from annotation_ui.security import redact_url
+from annotation_ui.settings import SettingsError
 
 
 def _env_int(name: str, default: int, lo: int, hi: int) -> int:
@@ -115,8 +121,6 @@ logger_class = RedactingLogger
 
 def _redact_flask_log() -> None:
     """Flask logs an unhandled error as "Exception on <path> [GET]": redact that path too."""
-    from flask.logging import default_handler
-
     if not any(isinstance(f, RedactFilter) for f in default_handler.filters):
         default_handler.addFilter(RedactFilter())
 
@@ -126,8 +130,6 @@ _redact_flask_log()
 
 # -- no Server header -------------------------------------------------------------------
 def _drop_server_header() -> None:
-    from gunicorn.http import wsgi
-
     if getattr(wsgi.Response.default_headers, "t2n_no_server", False):
         return
     original = wsgi.Response.default_headers
@@ -145,21 +147,13 @@ _drop_server_header()
 # -- hooks --------------------------------------------------------------------------------
 def on_starting(server):
     """Build the app once in the master: bad settings stop here in one line; the schema is migrated once."""
-    from annotation_ui import create_app
-    from annotation_ui.platforms.base import PlatformConfigError
-    from annotation_ui.settings import SettingsError
-
     try:
         app = create_app()
         app.extensions["t2n_db"]["engine"].dispose()  # the workers open their own connections
     except (SettingsError, PlatformConfigError) as e:
         server.log.error("error: %s", e)
         raise SystemExit(2) from None
-    except Exception as e:
-        import sqlalchemy as sa
-
-        if not isinstance(e, sa.exc.SQLAlchemyError):
-            raise
+    except sa.exc.SQLAlchemyError as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         server.log.error("error: the database in DATABASE_URL cannot be used: %s", first)
         raise SystemExit(2) from None

@@ -9,6 +9,7 @@ import argparse
 import logging
 import sys
 
+from . import evaluate
 from .errors import NavigationError
 
 #: Libraries that log their own timings at INFO; the CLI keeps them to warnings.
@@ -16,8 +17,6 @@ NOISY_LOGGERS = ("numba", "matplotlib", "PIL", "fontTools")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import evaluate
-
     parser = argparse.ArgumentParser(prog="python -m navigation",
                                      description="Score navigation predictions (or a baseline) on a Talk2Nav release.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")

@@ -1,12 +1,14 @@
-"""The numba kernels behind ``navigation.env`` and ``navigation.evaluate``.
+"""The numba kernels behind ``navigation.graph``, ``navigation.env`` and ``navigation.evaluate``.
 
-Kept in their own module so that numba is imported only when an agent moves
-or a trajectory is scored, and so numba caches the compiled kernels on disk
-(``cache=True``). Every kernel works on the CSR arrays of :class:`navigation.env.Graph`:
+Every kernel works on the CSR arrays of :class:`navigation.graph.Graph`:
 out-edges ``indptr, indices, weights, bearings`` sorted by ``(u, v)``, and the
 reversed graph ``rindptr, rindices, rweights`` for distances *to* a goal.
 Distances between nodes are great-circle metres from unit vectors ``xyz``
 (``2 R asin(chord / 2)``, the haversine formula written with a chord).
+Both searches, the A* of the routes stage and the oracle (:func:`astar`) and
+the evaluator's Dijkstra (:func:`distances_to_goals`), use the one binary heap
+of :func:`heap_push` and :func:`heap_pop`. numba caches the compiled kernels on
+disk (``cache=True``).
 """
 
 import numba
@@ -75,13 +77,17 @@ def random_actions(key, n):
 
 
 @numba.njit(cache=True, nogil=True)
-def random_walks(indptr, indices, weights, bearings, starts, headings, budgets, keys, max_actions, relative, strict):
+def random_walks(csr, episodes, relative, strict):
     """Walk every episode with uniform random moving actions until the next move would exceed its budget.
 
+    ``csr`` is ``(indptr, indices, weights, bearings)`` and ``episodes`` is
+    ``(starts, headings, budgets, keys, max_actions)``, one entry per episode.
     Returns ``(ptr, nodes)``: episode ``e`` visited ``nodes[ptr[e]:ptr[e+1]]``.
     A stay (no road in the sector, or a node without out-edges) uses up an
     action but adds no node; ``max_actions[e]`` bounds the actions.
     """
+    indptr, indices, weights, bearings = csr
+    starts, headings, budgets, keys, max_actions = episodes
     n_ep = starts.shape[0]
     ptr = np.zeros(n_ep + 1, dtype=np.int64)
     for e in range(n_ep):
@@ -128,10 +134,34 @@ def find_edges(indptr, indices, a, b):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def _heap_pop(hf, hn, size):
+# --------------------------------------------------------------------------- the binary heap
+# A min-heap of (key, node) in two parallel arrays ``hf`` (keys) and ``hn`` (nodes), ``size`` entries used.
+# Both searches push a node again when its key improves and skip stale entries when they pop (lazy deletion),
+# so a heap never holds more than one entry per edge relaxation, plus the source.
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def heap_push(hf, hn, size, key, node):
+    """Add ``(key, node)`` to the heap of ``size`` entries; return the new size."""
+    i = size
+    while i > 0:
+        p = (i - 1) // 2
+        if hf[p] > key:
+            hf[i] = hf[p]
+            hn[i] = hn[p]
+            i = p
+        else:
+            break
+    hf[i] = key
+    hn[i] = node
+    return size + 1
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def heap_pop(hf, hn, size):
+    """Remove the entry with the smallest key; return ``(node, key, new size)``. ``size`` must be > 0."""
     node = hn[0]
-    d = hf[0]
+    key = hf[0]
     size -= 1
     if size > 0:
         lf = hf[size]
@@ -151,23 +181,67 @@ def _heap_pop(hf, hn, size):
                 break
         hf[i] = lf
         hn[i] = ln
-    return node, d, size
+    return node, key, size
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def new_heap(n_edges):
+    """Return empty ``(keys, nodes)`` arrays large enough for a search with lazy deletion on ``n_edges`` edges."""
+    cap = n_edges + 16
+    return np.empty(cap, dtype=np.float64), np.empty(cap, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------- shortest paths
 
 
 @numba.njit(cache=True, nogil=True)
-def _heap_push(hf, hn, size, d, node):
-    i = size
-    while i > 0:
-        p = (i - 1) // 2
-        if hf[p] > d:
-            hf[i] = hf[p]
-            hn[i] = hn[p]
-            i = p
-        else:
-            break
-    hf[i] = d
-    hn[i] = node
-    return size + 1
+def astar(csr, coords, scratch, src, dst, tag):
+    """Return the length in metres of a shortest path ``src -> dst`` (A*), or -1.0 when ``dst`` is unreachable.
+
+    ``csr`` is ``(indptr, indices, weights)``; ``coords`` is ``(lat, lon,
+    cos lat)`` in radians, for the haversine heuristic, which is admissible and
+    consistent on great-circle edge lengths. ``scratch`` is ``(g, parent,
+    stamp, closed)``, four arrays of one entry per node, reused from query to
+    query: ``stamp`` and ``closed`` hold the query's ``tag``, so they are never
+    cleared, and ``parent`` leads back from ``dst`` to ``src`` afterwards.
+    """
+    indptr, indices, weights = csr
+    lat_r, lon_r, coslat = coords
+    g, parent, stamp, closed = scratch
+    hf, hn = new_heap(indices.shape[0])
+    lat_t = lat_r[dst]
+    lon_t = lon_r[dst]
+    cos_t = coslat[dst]
+    g[src] = 0.0
+    parent[src] = -1
+    stamp[src] = tag
+    size = heap_push(hf, hn, 0, 0.0, src)
+    while size > 0:
+        node, _, size = heap_pop(hf, hn, size)
+        if closed[node] == tag:
+            continue
+        closed[node] = tag
+        if node == dst:
+            return g[dst]
+        gn = g[node]
+        for k in range(indptr[node], indptr[node + 1]):
+            nb = indices[k]
+            if closed[nb] == tag:
+                continue
+            ng = gn + weights[k]
+            if stamp[nb] != tag or ng < g[nb]:
+                stamp[nb] = tag
+                g[nb] = ng
+                parent[nb] = node
+                # haversine heuristic to the target (metres)
+                dlat = lat_t - lat_r[nb]
+                dlon = lon_t - lon_r[nb]
+                a = np.sin(dlat * 0.5) ** 2 + coslat[nb] * cos_t * np.sin(dlon * 0.5) ** 2
+                a = min(a, 1.0)
+                h = 2.0 * EARTH_RADIUS_M * np.arcsin(np.sqrt(a))
+                # a hair below the true distance: rounding never overestimates
+                size = heap_push(hf, hn, size, ng + h * 0.999999, nb)
+    return -1.0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -183,9 +257,7 @@ def distances_to_goals(rindptr, rindices, rweights, goals, order, tptr, targets)
     stamp = np.zeros(n, dtype=np.int64)
     closed = np.zeros(n, dtype=np.int64)
     want = np.zeros(n, dtype=np.int64)
-    cap = rindices.shape[0] + 16
-    hf = np.empty(cap, dtype=np.float64)
-    hn = np.empty(cap, dtype=np.int64)
+    hf, hn = new_heap(rindices.shape[0])
     out = np.full(targets.shape[0], np.inf)
     a = 0
     tag = 0
@@ -205,11 +277,9 @@ def distances_to_goals(rindptr, rindices, rweights, goals, order, tptr, targets)
                     remaining += 1
         dist[src] = 0.0
         stamp[src] = tag
-        hf[0] = 0.0
-        hn[0] = src
-        size = 1
+        size = heap_push(hf, hn, 0, 0.0, src)
         while size > 0 and remaining > 0:
-            node, d, size = _heap_pop(hf, hn, size)
+            node, d, size = heap_pop(hf, hn, size)
             if closed[node] == tag:
                 continue
             closed[node] = tag
@@ -223,7 +293,7 @@ def distances_to_goals(rindptr, rindices, rweights, goals, order, tptr, targets)
                 if stamp[nb] != tag or nd < dist[nb]:
                     stamp[nb] = tag
                     dist[nb] = nd
-                    size = _heap_push(hf, hn, size, nd, nb)
+                    size = heap_push(hf, hn, size, nd, nb)
         for m in range(a, b):
             e = order[m]
             for i in range(tptr[e], tptr[e + 1]):

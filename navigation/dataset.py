@@ -12,10 +12,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch.utils.data import Dataset
+import torch  # noqa: TID253  (this module is the torch extra: navigation.release serves its names on first use)
+from torch.utils.data import Dataset  # noqa: TID253  (the base class of NavigationDataset)
 
-from .release import Release, load_release
+from ._records import Release, load_release
 
 
 def _image_tensor(path: Path | None, size: tuple[int, int] | None) -> torch.Tensor | None:
@@ -87,7 +87,8 @@ class NavigationDataset(Dataset):
         if self.memory_steps:
             # The memory the agent holds at each node: step (position - segment start) of its segment.
             steps = [r.memory[j].steps[p - r.sub_routes[j][0]][0] for p, j in enumerate(seg.tolist())]
-            item["memory_steps"] = torch.stack([_image_tensor(self.release.root / q, None) for q in steps])  # (T, 3, 200, 200)
+            # (T, 3, 200, 200)
+            item["memory_steps"] = torch.stack([_image_tensor(self.release.root / q, None) for q in steps])
         if self.memory:
             mem = [_image_tensor(self.release.root / m.path, None) for m in r.memory]
             item["memory"] = torch.stack(mem)  # (J, 3, 200, 200)

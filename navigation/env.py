@@ -41,19 +41,25 @@ only a walk that uses its whole budget reaches.
 
 from __future__ import annotations
 
-import collections
-import itertools
 import zlib
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
-import pandas as pd
+
+from core.geo import bearing_deg
+
+from . import _navkernels as K
+from .errors import ConfigError
+from .graph import Graph
+from .memory import render_memory, xy_from_latlon
+from .projection import four_views, roll_to_heading
+from .release import Release, load_release
 
 N_MOVES = 8
 STOP = 8
 ACTION_NAMES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW", "stop")
-RELATIVE_ACTION_NAMES = ("ahead", "ahead-right", "right", "back-right", "back", "back-left", "left", "ahead-left", "stop")
+RELATIVE_ACTION_NAMES = ("ahead", "ahead-right", "right", "back-right", "back", "back-left", "left", "ahead-left",
+                         "stop")
 MODES = ("relative", "absolute")
 NO_ROAD = ("nearest", "stay")
 
@@ -67,8 +73,6 @@ def action_from_bearing(bearing_deg) -> np.ndarray | int:
 
 def actions_for_path(lat, lon) -> list[int]:
     """Ground-truth absolute actions along a node path: the bin of the bearing to the next node, then stop."""
-    from core.geo import bearing_deg
-
     lat = np.asarray(lat, dtype=float)
     lon = np.asarray(lon, dtype=float)
     if lat.size == 0:
@@ -87,8 +91,6 @@ def relative_actions(bearings_deg, start_heading: float) -> list[int]:
 
 
 def _check_modes(mode: str, no_road: str) -> None:
-    from .errors import ConfigError
-
     problems = []
     if mode not in MODES:
         problems.append(f"mode must be one of {MODES}, got {mode!r}")
@@ -97,157 +99,6 @@ def _check_modes(mode: str, no_road: str) -> None:
     if problems:
         msg = "Environment settings: " + "; ".join(problems) + "."
         raise ConfigError(msg)
-
-
-# --------------------------------------------------------------------------- the graph
-
-
-class Graph:
-    """A directed street graph for moving and scoring: coordinates, out-edges with lengths and bearings.
-
-    Node ids must be the contiguous ``0..N-1`` of docs/ARTIFACTS.md. Edges are
-    held as CSR arrays sorted by ``(u, v)`` (``indptr, indices, weights,
-    bearings``) plus the reversed graph for distances *to* a goal. ``edges``
-    needs ``u, v, length_m``; ``bearing_deg`` is computed when absent.
-    """
-
-    def __init__(self, nodes: pd.DataFrame, edges: pd.DataFrame):
-        from core.geo import bearing_deg
-
-        nodes = nodes.sort_values("node_id")
-        ids = nodes["node_id"].to_numpy(dtype=np.int64)
-        n = len(ids)
-        if not np.array_equal(ids, np.arange(n)):
-            msg = f"Graph node ids must be 0..{n - 1} without gaps, got {n:,} ids from {ids.min()!r} to {ids.max()!r}."
-            raise ValueError(msg)
-        self.n = n
-        self.lat = nodes["lat"].to_numpy(dtype=float)
-        self.lon = nodes["lon"].to_numpy(dtype=float)
-        u = edges["u"].to_numpy(dtype=np.int64)
-        v = edges["v"].to_numpy(dtype=np.int64)
-        bad = (u < 0) | (u >= n) | (v < 0) | (v >= n)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            msg = f"Edge {int(u[i])} -> {int(v[i])} names a node outside 0..{n - 1} ({int(bad.sum()):,} such edges)."
-            raise ValueError(msg)
-        w = edges["length_m"].to_numpy(dtype=float)
-        if "bearing_deg" in edges:
-            b = edges["bearing_deg"].to_numpy(dtype=float) % 360.0
-        else:
-            b = bearing_deg(self.lat[u], self.lon[u], self.lat[v], self.lon[v])
-        order = np.lexsort((v, u))
-        self.indptr = np.searchsorted(u[order], np.arange(n + 1)).astype(np.int64)
-        self.indices, self.weights, self.bearings = v[order], w[order], b[order]
-        rorder = np.lexsort((u, v))
-        self.rindptr = np.searchsorted(v[rorder], np.arange(n + 1)).astype(np.int64)
-        self.rindices, self.rweights = u[rorder], w[rorder]
-        phi, lam = np.radians(self.lat), np.radians(self.lon)
-        self.xyz = np.column_stack([np.cos(phi) * np.cos(lam), np.cos(phi) * np.sin(lam), np.sin(phi)])
-        self._to_goal: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
-
-    @classmethod
-    def read(cls, path: str | Path) -> Graph:
-        """Load ``nodes.parquet`` and ``edges.parquet`` from a graph folder (``data/<region>/graph``) or a release."""
-        from .errors import InputFileError
-
-        d = Path(path)
-        if not (d / "nodes.parquet").exists() and (d / "graph" / "nodes.parquet").exists():
-            d = d / "graph"
-        try:
-            nodes = pd.read_parquet(d / "nodes.parquet", columns=["node_id", "lat", "lon"])
-            edges = pd.read_parquet(d / "edges.parquet", columns=["u", "v", "length_m", "bearing_deg"])
-        except (FileNotFoundError, OSError, ValueError, KeyError) as e:
-            msg = (f"No city graph in {str(path)!r} ({e}); pass a graph folder (data/<region>/graph) "
-                   "or a release folder.")
-            raise InputFileError(msg) from e
-        try:
-            return cls(nodes, edges)
-        except ValueError as e:
-            msg = f"{str(d)!r}: {e}"
-            raise InputFileError(msg) from e
-
-    # ---------------------------------------------------------------- edges
-
-    def out_edges(self, node: int) -> list[tuple[int, float, float]]:
-        """Return ``(v, bearing_deg, length_m)`` of every road leaving ``node``."""
-        s = slice(self.indptr[node], self.indptr[node + 1])
-        return list(zip(self.indices[s].tolist(), self.bearings[s].tolist(), self.weights[s].tolist()))
-
-    def edge_index(self, a: int, b: int) -> int:
-        """Return the CSR index of the edge ``a -> b``, or -1 when no edge joins them."""
-        lo, hi = int(self.indptr[a]), int(self.indptr[a + 1])
-        k = lo + int(np.searchsorted(self.indices[lo:hi], b))
-        return k if k < hi and self.indices[k] == b else -1
-
-    def has_edge(self, a: int, b: int) -> bool:
-        return 0 <= a < self.n and 0 <= b < self.n and self.edge_index(a, b) >= 0
-
-    def neighbours(self, node: int) -> set[int]:
-        """Return the nodes joined to ``node`` by an edge in either direction."""
-        out = self.indices[self.indptr[node] : self.indptr[node + 1]]
-        inc = self.rindices[self.rindptr[node] : self.rindptr[node + 1]]
-        return set(out.tolist()) | set(inc.tolist())
-
-    def path_length(self, nodes) -> float:
-        """Return the length in metres of a node path; a repeated node (a stay) adds nothing."""
-        total = 0.0
-        for a, b in itertools.pairwise(nodes):
-            if a == b:
-                continue
-            k = self.edge_index(int(a), int(b)) if 0 <= a < self.n and 0 <= b < self.n else -1
-            if k < 0:
-                msg = f"The trajectory steps from node {a} to node {b}, which no edge joins."
-                raise ValueError(msg)
-            total += float(self.weights[k])
-        return total
-
-    def dist_m(self, a, b) -> np.ndarray:
-        """Return the great-circle distance in metres between nodes ``a`` and ``b`` (arrays broadcast)."""
-        from core.geo import haversine_m
-
-        a, b = np.asarray(a), np.asarray(b)
-        return haversine_m(self.lat[a], self.lon[a], self.lat[b], self.lon[b])
-
-    # ---------------------------------------------------------------- shortest paths
-
-    def to_goal(self, goal: int) -> np.ndarray:
-        """Return the shortest-path distance in metres from every node to ``goal`` (cached for 64 goals)."""
-        goal = int(goal)
-        hit = self._to_goal.get(goal)
-        if hit is not None:
-            self._to_goal.move_to_end(goal)
-            return hit
-        from . import _navkernels as K
-
-        targets = np.arange(self.n, dtype=np.int64)
-        d = K.distances_to_goals(self.rindptr, self.rindices, self.rweights, np.array([goal]), np.zeros(1, np.int64),
-                                 np.array([0, self.n], dtype=np.int64), targets)
-        d.setflags(write=False)
-        self._to_goal[goal] = d
-        if len(self._to_goal) > 64:
-            self._to_goal.popitem(last=False)
-        return d
-
-    def shortest_path(self, a: int, b: int) -> list[int]:
-        """Return a shortest node path from ``a`` to ``b`` (A*, as the routes stage plans them)."""
-        from ._astar import astar
-
-        if a == b:
-            return [int(a)]
-        if not hasattr(self, "_astar_state"):
-            phi, lam = np.radians(self.lat), np.radians(self.lon)
-            self._astar_state = (phi, lam, np.cos(phi), np.empty(self.n), np.empty(self.n, np.int64),
-                                 np.zeros(self.n, np.int64), np.zeros(self.n, np.int64), [0])
-        phi, lam, coslat, g, parent, stamp, closed, tag = self._astar_state
-        tag[0] += 1
-        if astar(self.indptr, self.indices, self.weights, phi, lam, coslat, int(a), int(b), g, parent, stamp, closed,
-                 tag[0]) < 0:
-            msg = f"No path leads from node {a} to node {b}."
-            raise ValueError(msg)
-        path = [int(b)]
-        while path[-1] != a:
-            path.append(int(parent[path[-1]]))
-        return path[::-1]
 
 
 # --------------------------------------------------------------------------- moving
@@ -279,8 +130,6 @@ class GraphEnv:
 
     def edge_for(self, state: State, action: int) -> int:
         """Return the CSR index of the road a moving action takes, or -1 when the agent stays put."""
-        from . import _navkernels as K
-
         if not _is_action(action) or action == STOP:
             msg = f"A moving action is 0..{N_MOVES - 1}, got {action!r}."
             raise ValueError(msg)
@@ -324,8 +173,6 @@ def random_walk_key(seed: int, instr_id: str, repeat: int = 0) -> int:
 
 def random_actions(key: int, n: int) -> list[int]:
     """Return the first ``n`` moving actions (0..7) of a walk's random stream."""
-    from . import _navkernels as K
-
     return K.random_actions(np.uint64(key), int(n)).tolist()
 
 
@@ -346,21 +193,19 @@ def random_walks(graph: Graph, starts, headings, budgets_m, keys, *, mode: str =
     ``keys`` are the episodes' random streams (:func:`random_walk_key`);
     ``max_actions`` defaults to :func:`default_max_actions` at the graph's mean edge length.
     """
-    from . import _navkernels as K
-
     _check_modes(mode, no_road)
     starts = np.asarray(starts, dtype=np.int64)
     budgets = np.asarray(budgets_m, dtype=float)
     if max_actions is None:
         max_actions = default_max_actions(budgets, float(np.mean(graph.weights)) if graph.weights.size else 1.0)
     caps = np.broadcast_to(np.asarray(max_actions, dtype=np.int64), starts.shape).copy()
-    ptr, nodes = K.random_walks(graph.indptr, graph.indices, graph.weights, graph.bearings, starts,
-                                np.asarray(headings, dtype=float) % 360.0, budgets,
-                                np.asarray(keys, dtype=np.uint64), caps, mode == "relative", no_road == "stay")
+    episodes = (starts, np.asarray(headings, dtype=float) % 360.0, budgets, np.asarray(keys, dtype=np.uint64), caps)
+    ptr, nodes = K.random_walks((graph.indptr, graph.indices, graph.weights, graph.bearings), episodes,
+                                mode == "relative", no_road == "stay")
     return [nodes[ptr[e] : ptr[e + 1]].tolist() for e in range(len(starts))]
 
 
-def random_walk(graph: Graph, start: int, heading: float, budget_m: float, *, seed: int = 0, instr_id: str = "",
+def random_walk(graph: Graph, start: int, heading: float, budget_m: float, *, seed: int = 0, instr_id: str = "",  # noqa: PLR0913  (the keyword-only options of random_walks, for one episode)
                 mode: str = "relative", no_road: str = "nearest", max_actions: int | None = None) -> list[int]:
     """Return one seeded random walk from ``start`` (see :func:`random_walks`)."""
     return random_walks(graph, [start], [heading], [budget_m], [random_walk_key(seed, instr_id)], mode=mode,
@@ -385,8 +230,6 @@ class EnvConfig:
     view_size: int = 256
 
     def __post_init__(self):
-        from .errors import ConfigError
-
         _check_modes(self.mode, self.no_road)
         if not (isinstance(self.extra, (int, float)) and self.extra >= 0):
             msg = f"extra must be a number >= 0 (0.3 = 30% longer than the ground truth), got {self.extra!r}."
@@ -423,8 +266,6 @@ class NavEnv:
 
     def __init__(self, release, *, split: str = "test", level: int | str = 4, config: EnvConfig = EnvConfig(),
                  graph: Graph | None = None):
-        from .release import Release, load_release
-
         self.release = release if isinstance(release, Release) else load_release(release)
         self.config = config
         self.records = self.release.records(split, level)
@@ -540,8 +381,6 @@ class NavEnv:
     def _panorama(self, pid: str | None, heading: float):
         from PIL import Image
 
-        from .projection import four_views, roll_to_heading
-
         path = self.release.view_path(pid, "panorama")
         if path is None or not path.exists():
             return None, None
@@ -552,8 +391,6 @@ class NavEnv:
         return equi, four_views(equi, fov_deg=self.config.view_fov_deg, size=self.config.view_size)
 
     def _memory(self):
-        from .memory import render_memory, xy_from_latlon
-
         nodes = np.asarray(self._ep.nodes[self._ep.memory_from :])
         m = render_memory(xy_from_latlon(self.graph.lat[nodes], self.graph.lon[nodes]))
         return m.rgb(), m.scale_m_per_px

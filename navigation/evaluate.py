@@ -64,14 +64,23 @@ are array lookups, not re-scoring.
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib.util
 import json
 import logging
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from .env import MODES, NO_ROAD, STOP, Graph
+from core.io import atomic_path, read_jsonl, write_json
+
+from . import _navkernels as K
+from .env import MODES, NO_ROAD, STOP, GraphEnv, State, default_max_actions, random_walk_key, random_walks
+from .errors import ConfigError, InputFileError
+from .graph import Graph
+from .release import Release, load_release, panoid_nodes
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +121,6 @@ def _flatten(seqs, what: str) -> tuple[np.ndarray, np.ndarray]:
 
 def _step_lengths(graph: Graph, ptr: np.ndarray, nodes: np.ndarray, what: str) -> np.ndarray:
     """Return the length of the move into each position (0 at each start); raise on a node or move off the graph."""
-    from . import _navkernels as K
-
     bad = (nodes < 0) | (nodes >= graph.n)
     if bad.any():
         msg = f"The {what} visits node {int(nodes[bad][0])}, which is not in the graph (0..{graph.n - 1})."
@@ -149,8 +156,6 @@ class Scores:
     """
 
     def __init__(self, graph: Graph, golds, preds, missing=None):
-        from . import _navkernels as K
-
         if len(golds) != len(preds):
             msg = f"golds and preds must pair up, got {len(golds):,} and {len(preds):,}."
             raise ValueError(msg)
@@ -204,24 +209,25 @@ class Scores:
         keep = self.cut(extra)
         return [self.pred[a : a + k].tolist() for a, k in zip(self.pptr[:-1].tolist(), keep.tolist())]
 
-    def at(self, *, extra: float | None = DEFAULT_EXTRA, threshold_m: float = DEFAULT_THRESHOLD_M) -> dict[str, np.ndarray]:
+    def at(self, *, extra: float | None = DEFAULT_EXTRA,
+           threshold_m: float = DEFAULT_THRESHOLD_M) -> dict[str, np.ndarray]:
         """Return every per-episode metric for one budget and one destination threshold."""
         keep = self.cut(extra)
         idx = self.pptr[:-1] + keep - 1
         ne = self.ne_at[idx]
         s = (ne <= threshold_m + 1e-6).astype(float)  # 1 micrometre of rounding in the great-circle distance
-        l, walked = self.shortest_m, self.cum_m[idx]
-        p = np.where(walked <= l * (1.0 + _EPS) + _EPS, l, walked)  # SPL: the shortest path up to rounding is shortest
-        denom = np.maximum(p, l)
+        ell, walked = self.shortest_m, self.cum_m[idx]  # SPL's l and p
+        p = np.where(walked <= ell * (1.0 + _EPS) + _EPS, ell, walked)  # the shortest path up to rounding is shortest
+        denom = np.maximum(p, ell)
         with np.errstate(invalid="ignore", divide="ignore"):
-            spl = np.where(denom > 0, s * l / np.where(denom > 0, denom, 1.0), s)
+            spl = np.where(denom > 0, s * ell / np.where(denom > 0, denom, 1.0), s)
         ndtw = np.exp(-self.dtw_at[idx] / (self.glen * threshold_m))
         tc = self.tc_at[idx].astype(float)
         sed = tc * (1.0 - self.lev_at[idx] / np.maximum(self.glen, keep))
         steps = (keep - 1).astype(float)
         out = {"spl": spl, "ne_m": ne, "steps": steps, "success": s, "tc": tc, "spd_m": self.graph_m[idx], "sed": sed,
                "ndtw": ndtw, "sdtw": s * ndtw, "ne_graph_m": self.graph_m[idx], "path_length_m": walked.copy(),
-               "shortest_m": l.copy(), "truncated": (keep < self.plen).astype(float)}
+               "shortest_m": ell.copy(), "truncated": (keep < self.plen).astype(float)}
         if self.missing.any():  # no prediction: a failure, whatever the start's distance to the goal
             for k in ("spl", "success", "tc", "sed", "ndtw", "sdtw"):
                 out[k] = np.where(self.missing, 0.0, out[k])
@@ -276,9 +282,6 @@ def evaluate(graph: Graph, episodes, *, threshold_m: float = DEFAULT_THRESHOLD_M
 
 def read_predictions(path: str | Path) -> tuple[list, str]:
     """Read a predictions file: a JSON list (R2R) or JSON lines; return the entries and how to name one."""
-    from core import io as _io
-    from .errors import InputFileError
-
     path = Path(path)
     if not path.is_file():
         msg = f"Predictions file {str(path)!r} does not exist."
@@ -300,7 +303,7 @@ def read_predictions(path: str | Path) -> tuple[list, str]:
                       f"submission shape), got a JSON {type(doc).__name__}."
                 raise InputFileError(msg)
             return doc, "entry"
-    return _io.read_jsonl(path), "line"
+    return read_jsonl(path), "line"
 
 
 _DIGITS = re.compile(r"[0-9]+")
@@ -338,7 +341,69 @@ def trajectory_nodes(traj, panoids: dict[str, int] | None = None) -> tuple[list[
     return out, None
 
 
-def validate_predictions(entries: list, records: dict, graph: Graph, *, source: str, unit: str = "entry",
+def _entry_record(p, loc: str, records: dict, seen: dict[str, str]) -> tuple[object | None, str | None, str | None]:
+    """Return ``(record, instr_id, problem)`` of one prediction entry; the record is None when it names none."""
+    if not isinstance(p, dict):
+        return None, None, f"{loc} is not an object"
+    iid = p.get("instr_id", p.get("id"))
+    if not isinstance(iid, (str, int)) or isinstance(iid, bool):
+        return None, None, f"{loc} has no 'instr_id'"
+    iid = str(iid)
+    if iid in seen:
+        return None, iid, f"{loc}: instr_id {iid!r} repeats {seen[iid]}"
+    seen[iid] = loc
+    return records.get(iid), iid, None
+
+
+def _entry_trajectory(p: dict, r, graph: Graph, env: Callable[[], GraphEnv],
+                      panoids) -> tuple[list[int] | None, str | None]:
+    """Return ``(trajectory, None)`` of one entry for record ``r``, or ``(None, ": what is wrong")``.
+
+    ``env()`` returns the environment that rolls out an entry's ``actions``.
+    """
+    start = int(r.nodes[0])
+    if "trajectory" in p:
+        traj, why = trajectory_nodes(p["trajectory"], panoids)
+        if traj is None:
+            return None, f": {why}"
+    elif "actions" in p:
+        acts = p["actions"]
+        if not isinstance(acts, list) or any(isinstance(a, bool) or not isinstance(a, int) or not 0 <= a <= STOP
+                                             for a in acts):
+            return None, f": 'actions' must be a list of actions 0..{STOP}"
+        traj = env().rollout(State(start, float(r.start_heading) % 360.0), acts)
+    else:
+        return None, " needs a 'trajectory' (node ids) or 'actions'"
+    off = [x for x in traj if not 0 <= x < graph.n]
+    if off:
+        return None, f": node {off[0]} is not in the graph (0..{graph.n - 1})"
+    if traj[0] != start:
+        return None, f": the trajectory starts at node {traj[0]}, not at the start node {start}"
+    return traj, None
+
+
+def _off_edge_problems(ok: list, graph: Graph) -> list[tuple[int, str]]:
+    """Check every move of every trajectory at once; return each trajectory's first move that is not an edge."""
+    if not ok:
+        return []
+    ptr = np.cumsum([0] + [len(t) for _, t, _, _ in ok])
+    flat = np.fromiter((x for _, t, _, _ in ok for x in t), dtype=np.int64, count=int(ptr[-1]))
+    a, b = flat[:-1], flat[1:]
+    bad = (graph.edge_indices(a, b) < 0) & (a != b)
+    bad[ptr[1:-1] - 1] = False  # pairs that straddle two trajectories
+    first: dict[int, int] = {}
+    for e, pos in zip((np.searchsorted(ptr, np.flatnonzero(bad), side="right") - 1).tolist(),
+                      np.flatnonzero(bad).tolist()):
+        first.setdefault(e, pos)
+    out = []
+    for e, pos in first.items():
+        r, _, i, loc = ok[e]
+        out.append((i, f"{loc} ({r.id!r}): move {pos - ptr[e] + 1} from node {int(flat[pos])} to node "
+                       f"{int(flat[pos + 1])} is not an edge"))
+    return out
+
+
+def validate_predictions(entries: list, records: dict, graph: Graph, *, source: str, unit: str = "entry",  # noqa: PLR0913  (keyword-only options; the evaluator and tests pass them by name)
                          skip: frozenset = frozenset(), mode: str = "relative", no_road: str = "nearest",
                          limit: int = 5, panoids: dict[str, int] | None = None
                          ) -> tuple[list[tuple[object, list[int]]], int]:
@@ -347,87 +412,38 @@ def validate_predictions(entries: list, records: dict, graph: Graph, *, source: 
     Every problem is collected first; then one ``InputFileError`` names
     ``source`` and lists the first ``limit`` of them. Ids in ``skip`` (records
     of the split at levels not asked for) are passed over; their count is returned.
+    Entries that give ``actions`` are rolled out with ``mode`` and ``no_road``.
     ``panoids`` (panorama id -> node) lets a trajectory name panoramas
     (:func:`trajectory_nodes`).
     """
-    from . import _navkernels as K
-    from .env import GraphEnv, State
-    from .errors import InputFileError
-
     problems: list[tuple[int, str]] = []
     seen: dict[str, str] = {}
-    ok: list[tuple[object, list[int], str]] = []
+    ok: list[tuple[object, list[int], int, str]] = []
     skipped = 0
-    genv = None
+    env = functools.cache(lambda: GraphEnv(graph, mode=mode, no_road=no_road))  # made for the first entry of actions
     for i, p in enumerate(entries, 1):
         loc = f"{unit} {i}"
-        if not isinstance(p, dict):
-            problems.append((i, f"{loc} is not an object"))
-            continue
-        iid = p.get("instr_id", p.get("id"))
-        if not isinstance(iid, (str, int)) or isinstance(iid, bool):
-            problems.append((i, f"{loc} has no 'instr_id'"))
-            continue
-        iid = str(iid)
-        if iid in seen:
-            problems.append((i, f"{loc}: instr_id {iid!r} repeats {seen[iid]}"))
-            continue
-        seen[iid] = loc
-        r = records.get(iid)
-        if r is None:
+        r, iid, why = _entry_record(p, loc, records, seen)
+        if why is None and r is None:
             if iid in skip:
                 skipped += 1
-            else:
-                problems.append((i, f"{loc}: instr_id {iid!r} is not a record of this split"))
-            continue
-        start = int(r.nodes[0])
-        if "trajectory" in p:
-            traj, why = trajectory_nodes(p["trajectory"], panoids)
-            if traj is None:
-                problems.append((i, f"{loc} ({iid!r}): {why}"))
                 continue
-        elif "actions" in p:
-            acts = p["actions"]
-            if not isinstance(acts, list) or any(isinstance(a, bool) or not isinstance(a, int) or not 0 <= a <= STOP
-                                                 for a in acts):
-                problems.append((i, f"{loc} ({iid!r}): 'actions' must be a list of actions 0..{STOP}"))
-                continue
-            genv = genv or GraphEnv(graph, mode=mode, no_road=no_road)
-            traj = genv.rollout(State(start, float(r.start_heading) % 360.0), acts)
-        else:
-            problems.append((i, f"{loc} ({iid!r}) needs a 'trajectory' (node ids) or 'actions'"))
+            why = f"{loc}: instr_id {iid!r} is not a record of this split"
+        if why is not None:
+            problems.append((i, why))
             continue
-        off = [x for x in traj if not 0 <= x < graph.n]
-        if off:
-            problems.append((i, f"{loc} ({iid!r}): node {off[0]} is not in the graph (0..{graph.n - 1})"))
-            continue
-        if traj[0] != start:
-            problems.append((i, f"{loc} ({iid!r}): the trajectory starts at node {traj[0]}, not at the start node {start}"))
+        traj, why = _entry_trajectory(p, r, graph, env, panoids)
+        if traj is None:
+            problems.append((i, f"{loc} ({iid!r}){why}"))
             continue
         ok.append((r, traj, i, loc))
-    # Every move of every trajectory at once; report each trajectory's first move off the graph.
-    if ok:
-        ptr = np.cumsum([0] + [len(t) for _, t, _, _ in ok])
-        flat = np.fromiter((x for _, t, _, _ in ok for x in t), dtype=np.int64, count=int(ptr[-1]))
-        a, b = flat[:-1], flat[1:]
-        k = K.find_edges(graph.indptr, graph.indices, a, b)
-        bad = (k < 0) & (a != b)
-        bad[ptr[1:-1] - 1] = False  # pairs that straddle two trajectories
-        if bad.any():
-            ep = np.searchsorted(ptr, np.flatnonzero(bad), side="right") - 1
-            first = {}
-            for e, pos in zip(ep.tolist(), np.flatnonzero(bad).tolist()):
-                first.setdefault(e, pos)
-            for e, pos in first.items():
-                r, _, i, loc = ok[e]
-                text = (f"{loc} ({r.id!r}): move {pos - ptr[e] + 1} from node {int(flat[pos])} to node "
-                        f"{int(flat[pos + 1])} is not an edge")
-                problems.append((i, text))
+    problems += _off_edge_problems(ok, graph)
     if problems:
         problems.sort(key=lambda x: x[0])
-        more = f"; and {len(problems) - limit:,} more" if len(problems) > limit else ""
-        noun = "problem" if len(problems) == 1 else "problems"
-        msg = f"{source} has {len(problems):,} {noun}: " + "; ".join(t for _, t in problems[:limit]) + more + "."
+        n = len(problems)
+        more = f"; and {n - limit:,} more" if n > limit else ""
+        noun = "problem" if n == 1 else "problems"
+        msg = f"{source} has {n:,} {noun}: " + "; ".join(t for _, t in problems[:limit]) + more + "."
         raise InputFileError(msg)
     return [(r, t) for r, t, _, _ in ok], skipped
 
@@ -451,8 +467,6 @@ def route_lengths(graph: Graph, routes) -> np.ndarray:
 def random_predictions(graph: Graph, records, *, seed: int = 0, extra: float = DEFAULT_EXTRA, repeat: int = 0,
                        mode: str = "relative", no_road: str = "nearest") -> list[dict]:
     """Return the seeded random walk's predictions: random moving actions until the budget runs out."""
-    from .env import default_max_actions, random_walk_key, random_walks
-
     gold_m = route_lengths(graph, [r.nodes for r in records])
     moves = np.array([max(len(r.nodes) - 1, 1) for r in records])
     budget = gold_m * (1.0 + extra) * (1.0 + _EPS) + _EPS
@@ -542,8 +556,6 @@ def plot_sweeps(sweeps: dict, path: str | Path, *, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from core.io import atomic_path
-
     colours = {"1": "#2e64c0", "2": "#27ae60", "3": "#e67e22", "4": "#c0392b", "all": "#222222"}
     rows = [("spl", "SPL (%)", 100.0), ("ne_m", "navigation error (m)", 1.0), ("steps", "total steps", 1.0)]
     fig, axes = plt.subplots(3, 2, figsize=(9, 9.5), dpi=100, sharex="col")
@@ -580,7 +592,7 @@ def plot_sweeps(sweeps: dict, path: str | Path, *, title: str = "") -> Path:
     return path
 
 
-def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = LEVEL_KEYS,
+def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = LEVEL_KEYS,  # noqa: PLR0913  (one keyword-only option per flag of `python -m navigation evaluate`; callers pass them by name)
                      predictions: str | Path | None = None, baseline: str | None = None, seed: int = 0,
                      repeats: int = 1, extra: float = DEFAULT_EXTRA, threshold_m: float = DEFAULT_THRESHOLD_M,
                      mode: str = "relative", no_road: str = "nearest", graph: Graph | None = None,
@@ -591,12 +603,10 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
     scored as failures (see :class:`Scores`), unless ``only_submitted``.
     ``report["per_episode"]`` lists every scored episode.
     """
-    from .errors import ConfigError
-    from .release import Release, load_release
-
     bad = [k for k in levels if k not in LEVEL_KEYS]
     if bad or not levels or split not in SPLIT_CHOICES:
-        msg = f"levels must be some of {LEVEL_KEYS} and split one of {SPLIT_CHOICES}, got {tuple(levels)!r} and {split!r}."
+        msg = (f"levels must be some of {LEVEL_KEYS} and split one of {SPLIT_CHOICES}, "
+               f"got {tuple(levels)!r} and {split!r}.")
         raise ConfigError(msg)
     rel = release if isinstance(release, Release) else load_release(release)
     graph = graph if graph is not None else Graph.read(rel.root)
@@ -631,9 +641,6 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
         source = f"baseline {baseline}" + (f" (seed {seed}" + (f", {repeats} repeats)" if repeats > 1 else ")")
                                             if baseline == "random" else "")
     else:
-        from .errors import InputFileError
-        from .release import panoid_nodes
-
         entries, unit = read_predictions(predictions)
         pairs, skipped = validate_predictions(entries, records, graph, source=repr(str(predictions)), unit=unit,
                                               skip=others, mode=mode, no_road=no_road, panoids=panoid_nodes(rel.root))
@@ -719,15 +726,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=1, help="random baseline: walks per episode, averaged")
     parser.add_argument("--only-submitted", action="store_true",
                         help="score only the episodes the predictions give (default: a missing one is a failure)")
-    parser.add_argument("--out", type=Path, default=None, help="write the metrics as JSON here (with per-episode results)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write the metrics as JSON here (with per-episode results)")
     parser.add_argument("--plots", type=Path, default=None,
                         help="folder for the figure (default: beside --out as <out>.png)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from core import io as _io
-    from .errors import ConfigError
-
     problems = []
     if not args.extra >= 0:
         problems.append(f"--extra must be >= 0 (0.3 = 30% longer than the ground truth), got {args.extra!r}")
@@ -745,9 +750,11 @@ def run(args: argparse.Namespace) -> int:
           f"threshold {args.threshold:g} m, {args.mode} actions")
     print(format_table(report, paper=args.baseline == "random"))
     if args.out:
-        _io.write_json(args.out, report)
+        write_json(args.out, report)
     figure = None
-    if args.plots or args.out:
+    if (args.plots or args.out) and importlib.util.find_spec("matplotlib") is None:
+        log.info("No figure: matplotlib is not installed (pip install 'talk2nav-toolkit[viz]').")
+    elif args.plots or args.out:
         figure = (args.plots / "evaluate.png") if args.plots else args.out.with_suffix(".png")
         plot_sweeps(report["sweeps"], figure, title=f"{report['predictions']}, {args.split} split")
     lv = report["levels"]

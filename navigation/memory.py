@@ -33,10 +33,15 @@ PNGs it writes are also small and fast to encode.
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from core.geo import LocalProjection
+from core.io import write_bytes
 
 from .errors import ConfigError
 
@@ -131,8 +136,6 @@ def path_extent_m(xy_m: np.ndarray) -> float:
 
 def xy_from_latlon(lat, lon) -> np.ndarray:
     """Project a path to local metres (x east, y north) relative to its first point."""
-    from core.geo import LocalProjection
-
     lat = np.asarray(lat, dtype=float)
     lon = np.asarray(lon, dtype=float)
     if lat.size == 0:
@@ -196,9 +199,6 @@ def encode_png(image: np.ndarray, *, level: int = 1) -> bytes:
     Written directly (signature, IHDR, PLTE, one IDAT, IEND; filter type 0 on
     every row) because PIL's generic encoder costs several times the drawing.
     """
-    import struct
-    import zlib
-
     arr = np.ascontiguousarray(image, dtype=np.uint8)
     h, w = arr.shape
     raw = np.zeros((h, w + 1), dtype=np.uint8)
@@ -218,8 +218,6 @@ def encode_png(image: np.ndarray, *, level: int = 1) -> bytes:
 
 def write_memory_png(path: str | Path, memory: MemoryImage) -> None:
     """Write a memory image atomically as a palette PNG."""
-    from core.io import write_bytes
-
     write_bytes(path, memory.png_bytes())
 
 

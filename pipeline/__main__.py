@@ -1,9 +1,10 @@
 """Command-line entry point: ``python -m pipeline <stage> [options]``.
 
-Each stage is one module exposing ``add_arguments(parser)`` and ``run(args)``.
-Stage modules keep their top-level imports light (numpy, pandas) and import
-heavy libraries (torch, flask, geopandas) inside ``run``, so ``--help`` is fast;
-a stage whose module is missing is listed but refuses to run.
+Each stage is one light CLI module (``pipeline/cli/<stage>.py`` and the like)
+exposing ``add_arguments(parser)`` and ``run(args)``: it imports only light
+modules at its top and imports the stage's implementation inside ``run``, so
+``--help`` loads no stage code and is fast; a stage whose module is missing is
+listed but refuses to run.
 """
 
 from __future__ import annotations
@@ -11,23 +12,26 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from core.errors import Talk2NavError
 
 #: (stage, module, one-line help), in the order data flows through them.
 STAGES: list[tuple[str, str, str]] = [
-    ("osm", "pipeline.osm", "fetch or locate the region's OpenStreetMap data (Overpass or a local file)"),
-    ("graph", "pipeline.graph", "build the densified, directed city graph plus buildings and POIs"),
-    ("routes", "pipeline.routes", "sample long routes: K-means source/destination, A* path"),
-    ("panos", "pipeline.panoramas.stage", "attach a heading-centred 360 panorama and 4 views to every route node"),
-    ("pairs", "ranking.pairs", "sample 'which is the better landmark' image pairs for the crowd"),
-    ("simulate-rank", "ranking.simulate", "answer preference pairs with the labelled simulated crowd (offline demo)"),
-    ("ranker", "ranking.train", "train the Siamese Huber-rank landmark scorer from judgements"),
-    ("landmarks", "pipeline.landmarks", "choose 3 landmarks per route with the submodular objective"),
-    ("curate", "pipeline.curate", "clean and spell-check descriptions, flag guideline breaches"),
-    ("export", "pipeline.export", "write the versioned dataset release"),
-    ("evaluate", "navigation.evaluate", "score navigation predictions or a baseline: SPL, NE, steps, SR, TC, SPD, SED, nDTW, SDTW"),
+    ("osm", "pipeline.cli.osm", "fetch or locate the region's OpenStreetMap data (Overpass or a local file)"),
+    ("graph", "pipeline.cli.graph", "build the densified, directed city graph plus buildings and POIs"),
+    ("routes", "pipeline.cli.routes", "sample long routes: K-means source/destination, A* path"),
+    ("panos", "pipeline.cli.panos", "attach a heading-centred 360 panorama and 4 views to every route node"),
+    ("pairs", "ranking.cli.pairs", "sample 'which is the better landmark' image pairs for the crowd"),
+    ("simulate-rank", "ranking.cli.simulate",
+     "answer preference pairs with the labelled simulated crowd (offline demo)"),
+    ("ranker", "ranking.cli.train", "train the Siamese Huber-rank landmark scorer from judgements"),
+    ("landmarks", "pipeline.cli.landmarks", "choose 3 landmarks per route with the submodular objective"),
+    ("curate", "pipeline.cli.curate", "clean and spell-check descriptions, flag guideline breaches"),
+    ("export", "pipeline.cli.export", "write the versioned dataset release"),
+    ("evaluate", "navigation.evaluate",
+     "score navigation predictions or a baseline: SPL, NE, steps, SR, TC, SPD, SED, nDTW, SDTW"),
 ]
 
 #: Older stage names that still work.
@@ -72,8 +76,6 @@ def main(argv: list[str] | None = None) -> int:
     # tqdm reads TQDM_DISABLE when it is imported, and building the parser imports
     # the stage modules, so -q must take effect before that.
     if {"-q", "--quiet"} & set(argv[: next((i for i, a in enumerate(argv) if not a.startswith("-")), len(argv))]):
-        import os
-
         os.environ["TQDM_DISABLE"] = "1"
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -32,9 +32,23 @@ header-less CSV, not ``map.gpkg`` (SQLite), nor images.
 from __future__ import annotations
 
 import json
+import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from core.io import sha256_file
+
+#: The release's licences: ODbL for everything derived from OpenStreetMap, CC-BY-SA 4.0 for Mapillary imagery.
+ODBL = "https://opendatacommons.org/licenses/odbl/1-0/"
+CC_BY_SA = "https://creativecommons.org/licenses/by-sa/4.0/"
+#: How a release asks to be cited (croissant.json ``citeAs``).
+CITE_AS = ("Vasudevan, Dai, Van Gool. Talk2Nav: Long-Range Vision-and-Language Navigation with Dual "
+           "Attention and Spatial Memory. IJCV 2021.")
 CROISSANT_1_1 = "http://mlcommons.org/croissant/1.1"
 PARQUET = "application/x-parquet"
 JSONL = "application/jsonlines"
@@ -55,7 +69,8 @@ class Entry:
 
 
 LAYOUT = [
-    Entry("parquet/*.parquet", "{stem}", PARQUET, "Flat Parquet view of the {stem} routes, one row per description.", "parquet"),
+    Entry("parquet/*.parquet", "{stem}", PARQUET, "Flat Parquet view of the {stem} routes, one row per description.",
+          "parquet"),
     Entry("parquet/levels/*.parquet", "parquet-levels-{stem}", PARQUET,
           "Flat Parquet view of the {stem} sub-routes of levels 1-3, one row per sub-route.", "parquet-levels"),
     Entry("parquet/touchdown/*.parquet", "parquet-touchdown-{stem}", PARQUET,
@@ -68,35 +83,31 @@ LAYOUT = [
           "Touchdown-format records of the {stem} split (one JSON object per line).", "touchdown"),
     Entry("graph/nodes.parquet", "graph-nodes", PARQUET, "Nodes of the directed city graph (WGS84).", "graph-nodes"),
     Entry("graph/edges.parquet", "graph-edges", PARQUET, "Directed edges of the city graph.", "graph-edges"),
-    Entry("graph/pois.parquet", "graph-pois", PARQUET, "OpenStreetMap points of interest, each linked to the edge it faces.",
-          "graph-pois"),
+    Entry("graph/pois.parquet", "graph-pois", PARQUET,
+          "OpenStreetMap points of interest, each linked to the edge it faces.", "graph-pois"),
     Entry("graph/buildings.parquet", "graph-buildings", PARQUET,
-          "OpenStreetMap buildings with resolved heights (GeoParquet; the WKB geometry is not a field).", "graph-buildings"),
-    Entry("graph/trees.parquet", "graph-trees", PARQUET, "OpenStreetMap trees (GeoParquet; the WKB geometry is not a field).",
-          "graph-trees"),
-    Entry("graph/nodes.txt", "touchdown-graph-nodes", CSV, "Touchdown-style graph nodes: panoid, yaw, lat, lng.", "td-nodes",
-          header="panoid,yaw,lat,lng"),
-    Entry("graph/links.txt", "touchdown-graph-links", CSV, "Touchdown-style graph links: start, heading, end.", "td-links",
-          header="start,heading,end"),
+          "OpenStreetMap buildings with resolved heights (GeoParquet; the WKB geometry is not a field).",
+          "graph-buildings"),
+    Entry("graph/trees.parquet", "graph-trees", PARQUET,
+          "OpenStreetMap trees (GeoParquet; the WKB geometry is not a field).", "graph-trees"),
+    Entry("graph/nodes.txt", "touchdown-graph-nodes", CSV, "Touchdown-style graph nodes: panoid, yaw, lat, lng.",
+          "td-nodes", header="panoid,yaw,lat,lng"),
+    Entry("graph/links.txt", "touchdown-graph-links", CSV, "Touchdown-style graph links: start, heading, end.",
+          "td-links", header="start,heading,end"),
     Entry("graph/nodes_precise.csv", "touchdown-graph-nodes-precise", CSV,
           "The Touchdown graph's nodes (graph/nodes.txt, which has no header row) with exact values and node ids.",
           "td-nodes-precise"),
     Entry("graph/links_precise.csv", "touchdown-graph-links-precise", CSV,
           "The Touchdown graph's links (graph/links.txt, which has no header row) with exact bearings and nudges.",
           "td-links-precise"),
-    Entry("panos/index.parquet", "panoramas", PARQUET, "One row per panorama used by a route, with its provider and licence.",
-          "panos"),
+    Entry("panos/index.parquet", "panoramas", PARQUET,
+          "One row per panorama used by a route, with its provider and licence.", "panos"),
     Entry("panos/google_panos.csv", "google-panoramas", CSV,
           "Google Street View panoramas to fetch with panos/fetch_google_panos.py (not redistributed).", "google"),
 ]
 
 _ORDER = {"bool": 0, "int": 1, "float": 2, "str": 3}
 
-
-def _sha256(path: Path) -> str:
-    from core.io import sha256_file
-
-    return sha256_file(path)
 
 
 def _scalar_kind(v) -> str | None:
@@ -212,9 +223,6 @@ def _jsonl_fields(paths: list[Path]) -> list[tuple[str, str, str | None, str, in
 
 
 def _parquet_fields(path: Path) -> list[tuple[str, str, str | None, str, int]]:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     def kind(t) -> tuple[str | None, int]:
         depth = 0
         while pa.types.is_list(t) or pa.types.is_large_list(t):
@@ -240,8 +248,6 @@ def _parquet_fields(path: Path) -> list[tuple[str, str, str | None, str, int]]:
 
 
 def _csv_fields(path: Path) -> list[tuple[str, str, str | None, str, int]]:
-    import pandas as pd
-
     df = pd.read_csv(path)
     out = []
     for c in df.columns:
@@ -296,19 +302,21 @@ def croissant_metadata(out: Path, *, name: str, description: str, version: str, 
     for e, p, rs in files:
         rel = p.relative_to(out).as_posix()
         if e.group not in group_fields:
-            group_fields[e.group] = (_parquet_fields(p) if e.encoding == PARQUET else _csv_fields(p) if e.encoding == CSV
-                                     else _jsonl_fields(groups[e.group]))
+            group_fields[e.group] = (_parquet_fields(p) if e.encoding == PARQUET
+                                     else _csv_fields(p) if e.encoding == CSV else _jsonl_fields(groups[e.group]))
         fields = []
         for fname, column, json_path, kind, depth in group_fields[e.group]:
             kw = {"is_array": True, "array_shape": ",".join(["-1"] * depth)} if depth else {}
             transforms = [mlc.Transform(ctx=ctx, json_path=json_path)] if json_path else []
-            src = mlc.Source(ctx=ctx, file_object=rel, extract=mlc.Extract(ctx=ctx, column=column), transforms=transforms)
-            fields.append(mlc.Field(ctx=ctx, id=f"{rs}/{fname}", name=fname, data_types=[dtype[kind]], source=src, **kw))
+            src = mlc.Source(ctx=ctx, file_object=rel, extract=mlc.Extract(ctx=ctx, column=column),
+                             transforms=transforms)
+            fields.append(mlc.Field(ctx=ctx, id=f"{rs}/{fname}", name=fname, data_types=[dtype[kind]], source=src,
+                                    **kw))
         if not fields:
             continue
         desc = e.description.format(stem=p.stem, parent=p.parent.name)
         dist.append(mlc.FileObject(ctx=ctx, id=rel, name=rel, content_url=rel, encoding_formats=[e.encoding],
-                                   sha256=_sha256(p), description=desc))
+                                   sha256=sha256_file(p), description=desc))
         record_sets.append(mlc.RecordSet(ctx=ctx, id=rs, name=rs, description=desc, fields=fields))
     kw = {"url": url} if url else {}
     md = mlc.Metadata(ctx=ctx, name=name, description=description, version=version, license=list(licenses),
@@ -318,3 +326,41 @@ def croissant_metadata(out: Path, *, name: str, description: str, version: str, 
         msg = f"The Croissant metadata is invalid: {sorted(errors)[:3]!r}."
         raise RuntimeError(msg)
     return md.to_json()
+
+
+# --------------------------------------------------------------------------- the release's metadata
+
+
+def semver(version: str) -> str:
+    """Croissant wants MAJOR.MINOR.PATCH: 'v1' -> '1.0.0', 'v2.1' -> '2.1.0'; other names -> '0.0.0'."""
+    m = re.fullmatch(r"v?(\d+)(?:\.(\d+))?(?:\.(\d+))?", version)
+    return ".".join(g or "0" for g in m.groups()) if m else "0.0.0"
+
+
+def release_licenses(providers) -> list[str]:
+    """The release's licences (URLs): ODbL for everything derived from OSM, plus CC-BY-SA 4.0 with Mapillary imagery."""
+    return [ODBL] + ([CC_BY_SA] if "mapillary" in set(providers) else [])
+
+
+def release_metadata(out: Path, *, region: str, version: str, description: str, url: str | None = None,
+                     licenses: list[str] | None = None) -> dict:
+    """Build croissant.json (Croissant 1.1, JSON-LD) describing every data file of the release in ``out``.
+
+    One FileObject and one RecordSet per file (:data:`LAYOUT`); ``url`` is the
+    dataset's web page (``--url`` / ``[release] url``), left out when not given.
+    """
+    return croissant_metadata(out, name=f"talk2nav-{region}", description=description, version=semver(version),
+                              licenses=licenses or [ODBL], url=url, cite_as=CITE_AS, date_published="2026-01-01")
+
+
+def validate_croissant(path: Path) -> None:
+    """Load croissant.json back with mlcroissant and raise on any error it reports."""
+    import mlcroissant as mlc
+
+    with warnings.catch_warnings():
+        # rdflib (under mlcroissant) warns that its ConjunctiveGraph is deprecated; not ours to fix.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        ds = mlc.Dataset(jsonld=str(path))
+    if ds.metadata.issues.errors:
+        msg = f"{str(path)!r} fails Croissant validation: {sorted(ds.metadata.issues.errors)[:3]!r}."
+        raise RuntimeError(msg)

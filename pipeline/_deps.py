@@ -5,9 +5,11 @@ assignment per stage, ``DEPS_NAME := file file ...``: the ``.py`` files of the
 project's own packages (the top-level folders holding an ``__init__.py``:
 ``pipeline``, ``ranking``, ``annotation_ui``, ``navigation``, ...) that
 ``module`` imports, directly or through other project modules, at top level or
-inside functions (stages import lazily), plus every package ``__init__.py`` on
-the way, plus the non-Python files beside a module that its source names in a
-string literal (``annotation_ui/db.py`` names the ``"migrations"`` folder). Third-party and standard-library imports are left
+inside functions (a stage's CLI module, ``pipeline/cli/<stage>.py``, imports its
+implementation inside ``run``, and that import counts), plus every package
+``__init__.py`` on the way, plus the non-Python files beside a module that its
+source names in a string literal (``annotation_ui/db.py`` names the
+``"migrations"`` folder). Third-party and standard-library imports are left
 out. It is a script on purpose: stdlib only and run by path, so it imports no
 package (no numpy, no torch) and works before the virtualenv exists.
 

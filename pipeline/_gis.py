@@ -22,11 +22,20 @@ byte-identical.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import os
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import shapely
+from shapely.geometry import Point
+
+from core.errors import InputFileError, Talk2NavError
+from core.geo import haversine_m
+from core.io import atomic_path, default_file_mode
 
 CRS = "EPSG:4326"
 GEOPARQUET_VERSION = "1.1.0"
@@ -53,10 +62,6 @@ def nodes_frame(nodes):
 
 def edges_frame(edges, nodes):
     """Graph edges as two-point LineStrings from node ``u`` to node ``v``, every column kept."""
-    import shapely
-
-    from core.errors import InputFileError
-
     ids = nodes["node_id"].to_numpy(np.int64)
     order = np.argsort(ids, kind="stable")
     lon, lat = nodes["lon"].to_numpy(float)[order], nodes["lat"].to_numpy(float)[order]
@@ -86,8 +91,6 @@ def read_geoparquet(path: Path, what: str):
     """Read a GeoParquet file of the graph stage in EPSG:4326; a file without geometry or CRS is one clear error."""
     import geopandas as gpd
 
-    from core.errors import InputFileError
-
     hint = "build the graph again (`python -m pipeline graph`), which writes GeoParquet in EPSG:4326"
     try:
         gdf = gpd.read_parquet(path)
@@ -101,15 +104,12 @@ def read_geoparquet(path: Path, what: str):
 
 
 def check_geoparquet(path: Path, what: str) -> None:
-    """Raise one clear error unless ``path`` has a WKB ``geometry`` column (what :func:`export.link_pois` reads)."""
-    import pyarrow.parquet as pq
-
-    from core.errors import InputFileError
-
+    """Raise one clear error unless ``path`` has a WKB ``geometry`` column (what :func:`link_pois` reads)."""
     try:
         names = pq.read_schema(path).names
     except (OSError, ValueError) as e:
-        msg = f"{str(path)!r} ({what}) is not a readable Parquet file ({e}); build the graph again (`python -m pipeline graph`)."
+        msg = (f"{str(path)!r} ({what}) is not a readable Parquet file ({e}); "
+               "build the graph again (`python -m pipeline graph`).")
         raise InputFileError(msg) from e
     if "geometry" not in names:
         msg = (f"{str(path)!r} ({what}) has no 'geometry' column; build the graph again (`python -m pipeline graph`), "
@@ -119,8 +119,6 @@ def check_geoparquet(path: Path, what: str) -> None:
 
 def write_geoparquet(path: Path, gdf) -> None:
     """Write GeoParquet 1.1 (WKB, EPSG:4326, zstd) atomically."""
-    from core.io import atomic_path
-
     with atomic_path(path) as tmp:
         gdf.to_parquet(tmp, index=False, compression="zstd", schema_version=GEOPARQUET_VERSION)
 
@@ -135,11 +133,6 @@ def routes_frame(records: list[dict], subroutes: list[dict]):
     its coordinates for a sub-route. A one-node route is a degenerate line
     (its point twice), not an invalid one.
     """
-    import pandas as pd
-    import shapely
-
-    from core.geo import haversine_m
-
     items = [*records, *subroutes]
     parts = [np.asarray(r["coordinates"], dtype=float).reshape(-1, 2) for r in items]
     parts = [c if len(c) >= 2 else np.repeat(c, 2, axis=0) for c in parts]
@@ -170,9 +163,6 @@ def routes_frame(records: list[dict], subroutes: list[dict]):
 
 def landmarks_frame(records: list[dict]):
     """One Point per landmark of each full route record, with its record, route and position."""
-    import pandas as pd
-    from shapely.geometry import Point
-
     rows, geom = [], []
     for r in records:
         for lm in r["landmarks"]:
@@ -186,10 +176,8 @@ def landmarks_frame(records: list[dict]):
 
 
 def panoramas_frame(index):
-    """One Point per released panorama (where it was taken: ``pano_lat``/``pano_lon``, else its node's ``lat``/``lon``)."""
+    """One Point per released panorama: where it was taken (``pano_lat``/``pano_lon``), else at its node."""
     import geopandas as gpd
-
-    import pandas as pd
 
     df = index.copy()
     lat, lon = df["lat"].to_numpy(float), df["lon"].to_numpy(float)
@@ -218,7 +206,7 @@ def _for_gpkg(gdf):
 def _fixed_gdal_date(engine: str):
     """Set GDAL's ``OGR_CURRENT_DATE`` (the GeoPackage ``last_change``) for the duration, then restore it."""
     if engine == "pyogrio":
-        import pyogrio
+        import pyogrio  # noqa: PLC0415  (optional: whichever GDAL binding is installed, see gis_engine)
 
         old = pyogrio.get_gdal_config_option("OGR_CURRENT_DATE")
         pyogrio.set_gdal_config_options({"OGR_CURRENT_DATE": GPKG_TIMESTAMP})
@@ -227,7 +215,7 @@ def _fixed_gdal_date(engine: str):
         finally:
             pyogrio.set_gdal_config_options({"OGR_CURRENT_DATE": old})
     else:
-        import fiona
+        import fiona  # noqa: PLC0415  (optional: whichever GDAL binding is installed, see gis_engine)
 
         with fiona.Env(OGR_CURRENT_DATE=GPKG_TIMESTAMP):
             yield
@@ -235,10 +223,6 @@ def _fixed_gdal_date(engine: str):
 
 def gis_engine() -> str:
     """``pyogrio`` when installed, else ``fiona``; neither is one clear error."""
-    import importlib.util
-
-    from core.errors import Talk2NavError
-
     for name in ("pyogrio", "fiona"):
         if importlib.util.find_spec(name) is not None:
             return name
@@ -252,8 +236,6 @@ def write_map(path: Path, layers: dict) -> dict[str, int]:
     The file is built under a temporary name beside ``path`` (GDAL creates
     it, so it must not exist yet) and renamed over ``path`` when complete.
     """
-    from core.io import default_file_mode
-
     engine = gis_engine()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

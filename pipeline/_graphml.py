@@ -35,6 +35,8 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from core.io import write_bytes
+
 _HEAD = ('<?xml version="1.0" encoding="utf-8"?>\n'
          '<graphml xmlns="http://graphml.graphdrawing.org/xmlns" '
          'xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" '
@@ -89,8 +91,9 @@ def graphml_text(nodes, edges, *, name: str | None = None) -> str:
                                   nodes["lon"].astype(float).tolist(), street_count.tolist(), osm.tolist()):
         out.append(f'<node id="{i}"><data key="n0">{lat!r}</data><data key="n1">{lon!r}</data>'
                    f'<data key="n2">{sc}</data><data key="n3">{o}</data></node>\n')
-    for a, b, w, ln, br, ow, hw, nm in zip(u.tolist(), v.tolist(), way.tolist(), edges["length_m"].astype(float).tolist(),
-                                           edges["bearing_deg"].astype(float).tolist(), oneway.tolist(), highway, names):
+    lengths, bearings = edges["length_m"].astype(float).tolist(), edges["bearing_deg"].astype(float).tolist()
+    for a, b, w, ln, br, ow, hw, nm in zip(u.tolist(), v.tolist(), way.tolist(), lengths, bearings, oneway.tolist(),
+                                           highway, names):
         out.append(f'<edge source="{a}" target="{b}"><data key="e0">{w}</data><data key="e1">{ln!r}</data>'
                    f'<data key="e2">{br!r}</data><data key="e3">{ow}</data>')
         if hw:
@@ -106,8 +109,6 @@ def write_graphml(path: str | Path, nodes, edges, *, name: str | None = None, at
     """Write ``graph.graphml`` (atomically unless ``atomic=False``, e.g. inside a folder renamed as a whole)."""
     data = graphml_text(nodes, edges, name=name).encode("utf-8")
     if atomic:
-        from core.io import write_bytes
-
         write_bytes(path, data)
     else:
         p = Path(path)

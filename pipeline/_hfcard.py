@@ -24,16 +24,19 @@ import json
 import logging
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ._croissant import CC_BY_SA, ODBL
+from .artifacts import SPLITS, TOUCHDOWN_SPLITS
+
 log = logging.getLogger(__name__)
 
 #: Licence URL (as in croissant.json) -> the Hub's licence id.
-HF_LICENSE = {
-    "https://opendatacommons.org/licenses/odbl/1-0/": "odbl",
-    "https://creativecommons.org/licenses/by-sa/4.0/": "cc-by-sa-4.0",
-}
-SPLITS = ("train", "val", "test")
-TOUCHDOWN_SPLITS = ("train", "dev", "test")
-#: The flat view of the sub-routes (the routes' view, ``export.PARQUET_COLUMNS``, with the level's own columns).
+HF_LICENSE = {ODBL: "odbl", CC_BY_SA: "cc-by-sa-4.0"}
+#: Touchdown's names of the splits, in the release's order.
+TD_SPLITS = tuple(TOUCHDOWN_SPLITS[s] for s in SPLITS)
+#: The flat view of the sub-routes (the routes' view, ``PARQUET_COLUMNS``, with the level's own columns).
 LEVEL_COLUMNS = [
     ("id", "string"), ("parent_id", "string"), ("route_id", "string"), ("split", "string"), ("level", "int64"),
     ("first_segment", "int64"), ("text", "string"), ("landmarks", "list<string>"), ("directions", "list<string>"),
@@ -45,16 +48,12 @@ LEVEL_COLUMNS = [
 
 def _write_table(path: Path, table) -> None:
     # Inside the export's temporary folder, which is renamed as a whole: a plain write suffices.
-    import pyarrow.parquet as pq
-
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path, compression="zstd")
 
 
 def levels_table(subroutes: list[dict]):
     """The flat Parquet view of sub-route records (one row per sub-route)."""
-    import pyarrow as pa
-
     get = {
         "text": lambda r: r["instruction"]["text"],
         "landmarks": lambda r: [s["landmark"] for s in r["segments"]],
@@ -70,19 +69,21 @@ def levels_table(subroutes: list[dict]):
     return pa.table(cols, schema=pa.schema([(name, types[t]) for name, t in LEVEL_COLUMNS]))
 
 
-def write_parquet_views(out: Path, subroutes: list[dict], touchdown: dict[str, list[dict]]) -> None:
-    """Write ``parquet/levels/{split}.parquet`` and ``parquet/touchdown/{split}.parquet`` (keys: Touchdown's names)."""
-    import pyarrow as pa
-
+def write_levels_views(out: Path, subroutes: list[dict]) -> None:
+    """Write ``parquet/levels/{split}.parquet``: the sub-routes of levels 1, 2 and 3 in turn."""
     for s in SPLITS:
         recs = sorted((x for x in subroutes if x["split"] == s), key=lambda x: x["level"])  # as levels/1, 2, 3 in turn
         _write_table(out / "parquet" / "levels" / f"{s}.parquet", levels_table(recs))
-    everything = [t for s in TOUCHDOWN_SPLITS for t in touchdown.get(s, [])]
+
+
+def write_touchdown_views(out: Path, touchdown: dict[str, list[dict]]) -> None:
+    """Write ``parquet/touchdown/{split}.parquet`` (keys: Touchdown's split names), unless no record has a split."""
+    everything = [t for s in TD_SPLITS for t in touchdown.get(s, [])]
     if not everything:
         return
     try:
         schema = pa.Table.from_pylist(everything).schema  # one schema for every split, an empty one included
-        tables = {s: pa.Table.from_pylist(touchdown.get(s, []), schema=schema) for s in TOUCHDOWN_SPLITS}
+        tables = {s: pa.Table.from_pylist(touchdown.get(s, []), schema=schema) for s in TD_SPLITS}
     except (pa.ArrowInvalid, pa.ArrowTypeError) as e:
         log.warning("The Touchdown records do not fit one Parquet schema (%s); the dataset card has no 'touchdown' "
                     "configuration (touchdown/ is written as before).", e)
@@ -97,8 +98,6 @@ def _q(s: str) -> str:
 
 
 def _parquet_rows(path: Path) -> int | None:
-    import pyarrow.parquet as pq
-
     return pq.ParquetFile(path).metadata.num_rows if path.is_file() else None
 
 
@@ -106,7 +105,7 @@ def card_configs(out: Path) -> list[tuple[str, list[tuple[str, list[str], int]]]
     """[(config name, [(split, [relative paths], rows)])] of the release in ``out``: the Parquet views that exist."""
     configs = []
     for name, folder, splits in (("default", "parquet", SPLITS), ("levels", "parquet/levels", SPLITS),
-                                 ("touchdown", "parquet/touchdown", TOUCHDOWN_SPLITS)):
+                                 ("touchdown", "parquet/touchdown", TD_SPLITS)):
         found = [(s, [f"{folder}/{s}.parquet"], _parquet_rows(out / folder / f"{s}.parquet")) for s in splits]
         found = [(s, p, n) for s, p, n in found if n]  # datasets refuses a split of empty files
         if found:

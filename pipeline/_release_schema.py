@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+from jsonschema import Draft202012Validator
+
+try:
+    import fastjsonschema
+except ImportError:  # pragma: no cover - optional speed-up
+    fastjsonschema = None
+
 SCHEMA_ID = "https://talk2nav-toolkit.invalid/schema/release-1.json"
 
 _num = {"type": "number"}
@@ -133,8 +140,8 @@ ROUTE = {
                               "properties": {"landmarks": _four, "directions": _four}},
                 "corrections": {"type": "array", "items": _correction},
                 "cleanup": {"type": "array"},
-                "flags": {"type": "array", "items": {"type": "object", "required": ["flag"],
-                                                     "properties": {"flag": {"enum": ["street_name", "empty", "short", "non_english", "duplicate"]}}}},
+                "flags": {"type": "array", "items": {"type": "object", "required": ["flag"], "properties": {
+                    "flag": {"enum": ["street_name", "empty", "short", "non_english", "duplicate"]}}}},
                 "corrector": {"enum": ["languagetool", "offline-symspell"]},
             },
         },
@@ -209,13 +216,7 @@ def validators() -> dict:
     again with ``jsonschema`` to list *every* problem with its path. Without
     ``fastjsonschema`` installed, ``jsonschema`` checks every record.
     """
-    from jsonschema import Draft202012Validator
-
     schema = release_schema()
-    try:
-        import fastjsonschema
-    except ImportError:  # pragma: no cover - optional speed-up
-        fastjsonschema = None
     out = {}
     for kind in ("route", "subroute", "touchdown"):
         sub = schema["$defs"][kind]

@@ -20,6 +20,7 @@ with offsets into the text they were given.
 from __future__ import annotations
 
 import functools
+import importlib.resources
 import logging
 import os
 import re
@@ -27,6 +28,8 @@ import shutil
 import unicodedata
 from dataclasses import dataclass
 from typing import Iterable, Protocol
+
+from core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -132,8 +135,6 @@ def _match_case(template: str, word: str) -> str:
 
 @functools.lru_cache(maxsize=1)
 def _symspell(max_edit_distance: int):
-    import importlib.resources
-
     from symspellpy import SymSpell
 
     sym = SymSpell(max_dictionary_edit_distance=max_edit_distance, prefix_length=7)
@@ -276,8 +277,6 @@ def make_corrector(protected: frozenset[str], *, mode: str = "auto", url: str | 
     ``mode`` is ``auto``, ``languagetool`` or ``offline``. ``url`` defaults to
     ``$LANGUAGETOOL_URL``. Returns the corrector and a sentence saying why it was chosen.
     """
-    from core.errors import ConfigError
-
     if mode not in {"auto", "languagetool", "offline"}:
         msg = f"The spelling corrector must be auto, languagetool or offline, got {mode!r}."
         raise ConfigError(msg)
@@ -296,7 +295,8 @@ def make_corrector(protected: frozenset[str], *, mode: str = "auto", url: str | 
                 log.warning("%s; using the offline corrector.", reason)
                 return SymSpellCorrector(protected), f"offline symspellpy ({reason})"
         if mode == "languagetool":
-            msg = "No LanguageTool server: set LANGUAGETOOL_URL, or install Java and LanguageTool, or use --corrector offline."
+            msg = ("No LanguageTool server: set LANGUAGETOOL_URL, or install Java and LanguageTool, "
+                   "or use --corrector offline.")
             raise ConfigError(msg)
         return SymSpellCorrector(protected), "offline symspellpy (no LANGUAGETOOL_URL and no local LanguageTool)"
     return SymSpellCorrector(protected), "offline symspellpy (requested)"

@@ -11,6 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core.io import atomic_path
+
+from ._spell import words
+
 #: Table 1 of the paper: (key, criteria, R2R, Touchdown, Talk2Nav). The paper's
 #: second "Length of landmark desc" row is the directional one (a typo there).
 PAPER_TABLE1 = [
@@ -35,8 +39,6 @@ def _mean(xs) -> float:
 
 def release_stats(records: list[dict]) -> dict:
     """Compute this release's Table 1 values and the length distributions from route records."""
-    from ._spell import words
-
     routes = {r["route_id"]: r for r in records}
     panos = {p for r in routes.values() for p in r["pano_ids"] if p}
     views_per_path = [sum(1 for p in r["pano_ids"] if p) for r in routes.values()]
@@ -102,8 +104,6 @@ def write_histograms(lengths: dict[str, list[int]], out_dir: Path) -> list[Path]
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from core.io import atomic_path
 
     titles = {"landmark": "(a) Landmark descriptions", "directional": "(b) Local directional instructions",
               "navigational": "(c) Complete navigational instructions"}

@@ -54,10 +54,22 @@ from pathlib import Path
 
 import numpy as np
 
+from core.errors import InputFileError
+from core.geo import bearing_deg
 from navigation.release import panoid_nodes  # noqa: F401  (moved: the evaluator reads it)
 
 #: What a panoid may not hold: the files are comma-separated lines.
 _BAD_PANOID = re.compile(r"[,\s]")
+
+
+def node_panoids(n_nodes: int, panos) -> list[str]:
+    """Return one Touchdown panoid per graph node: its first panorama id, else ``node-<id>``."""
+    ids = [f"node-{i}" for i in range(n_nodes)]
+    first = panos.sort_values("pano_id").drop_duplicates("node_id")
+    for nid, pid in zip(first["node_id"].to_numpy(), first["pano_id"].to_numpy()):
+        if 0 <= int(nid) < n_nodes:
+            ids[int(nid)] = str(pid)
+    return ids
 
 
 def round_deg(x) -> np.ndarray:
@@ -128,10 +140,6 @@ class TouchdownGraph:
     @classmethod
     def build(cls, nodes, edges, panos) -> TouchdownGraph:
         """Build from the graph stage's nodes/edges and the panorama index (``node_id, pano_id, heading_deg``)."""
-        from core.errors import InputFileError
-        from core.geo import bearing_deg
-        from .export import node_panoids
-
         nodes = nodes.sort_values("node_id")
         n = len(nodes)
         panoid = node_panoids(n, panos)
@@ -193,8 +201,6 @@ class TouchdownGraph:
 
     def record(self, rec: dict) -> dict:
         """Return the Touchdown record of a release route record (and note whether it can be walked)."""
-        from core.errors import InputFileError
-
         nodes = [int(x) for x in rec["nodes"]]
         if len(nodes) > 1:
             try:

@@ -32,6 +32,7 @@ from .config import DATA_DIR
 __all__ = [
     "NODE_COLUMNS",
     "PANO_INDEX_COLUMNS",
+    "PANO_INDEX_SCHEMA",
     "PANO_VIEWS",
     "SPLITS",
     "TOUCHDOWN_SPLITS",
@@ -55,7 +56,16 @@ PANO_VIEWS = ("left", "front", "right", "rear")
 VIEW_HEADINGS = {"front": 0, "right": 90, "rear": 180, "left": 270}
 #: Columns every graph node table has.
 NODE_COLUMNS = ("node_id", "lat", "lon")
-#: Columns every panorama index has (docs/ARTIFACTS.md, panos/).
+#: The panorama index the panos stage writes: every column, in file order, with its pandas dtype
+#: (docs/ARTIFACTS.md, panos/). ``path`` and ``view_<view>`` are relative to the panos folder.
+PANO_INDEX_SCHEMA = {
+    "pano_id": "string", "source_pano_id": "string", "node_id": "int64", "lat": "float64", "lon": "float64",
+    "pano_lat": "float64", "pano_lon": "float64", "distance_m": "float64", "heading_deg": "float64",
+    "north_offset_deg": "float64", "capture_date": "string", "attribution": "string", "license": "string",
+    "provider": "string", "path": "string", **{f"view_{v}": "string" for v in PANO_VIEWS}, "sha256": "string",
+    "width": "int64", "height": "int64", "view_fov_deg": "float64", "view_size": "int64",
+}
+#: The columns of :data:`PANO_INDEX_SCHEMA` a reader may rely on in any panorama index (the readers check these).
 PANO_INDEX_COLUMNS = ("pano_id", "node_id", "lat", "lon", "path", "view_front", "sha256")
 
 
@@ -86,6 +96,16 @@ class RegionPaths:
     def osm_source(self) -> Path:
         """``osm/source.json``: which OSM file the graph was built from (the osm stage)."""
         return self.osm_dir / "source.json"
+
+    @property
+    def overpass_json(self) -> Path:
+        """``osm/overpass.json.gz``: the merged Overpass answer (the osm stage, ``[source] kind = "overpass"``)."""
+        return self.osm_dir / "overpass.json.gz"
+
+    @property
+    def overpass_cache(self) -> Path:
+        """``osm/cache/``: one gzipped Overpass answer per tile, by the sha256 of its query."""
+        return self.osm_dir / "cache"
 
     # graph --------------------------------------------------------------------
     @property

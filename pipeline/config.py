@@ -15,6 +15,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from core.errors import ConfigError
 
@@ -81,8 +82,6 @@ class ReleaseConfig:
 
 def check_url(value: str, *, where: str) -> str:
     """Return ``value`` when it is an absolute http(s) URL with a host; otherwise raise one ``ConfigError``."""
-    from urllib.parse import urlsplit
-
     ok = isinstance(value, str) and not any(c.isspace() for c in value)
     if ok:
         try:

@@ -20,7 +20,6 @@ Outputs: ``curated/descriptions.jsonl``, ``report.json`` and ``report.md``
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import re
@@ -28,6 +27,16 @@ import unicodedata
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from core import io as _io
+from core.errors import InputFileError
+
+from ._spell import clean_text, make_corrector, protected_vocabulary, words
+from .artifacts import read_edges, read_jsonl_artifact
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +88,8 @@ def assemble_instruction(landmarks: list[str], directions: list[str]) -> dict:
     instruction) and ``segments`` (T(X) as ``[{"landmark", "direction"}]``).
     """
     if len(landmarks) != len(directions):
-        msg = f"A route needs as many landmark as direction descriptions, got {len(landmarks)} and {len(directions)}."
+        msg = (f"A route needs as many landmark as direction descriptions, "
+               f"got {len(landmarks)} and {len(directions)}.")
         raise ValueError(msg)
     parts: list[str] = []
     spans: list[dict] = []
@@ -121,16 +131,9 @@ def region_names(graph_dir: str | Path) -> tuple[list[str], list[str]]:
     ``pois.parquet`` ``name`` and ``brand`` and ``buildings.parquet`` ``name``.
     Missing POI or building files are fine (a region may have none).
     """
-    import pandas as pd
-
-    from core.errors import InputFileError
-
     graph_dir = Path(graph_dir)
-    edges = graph_dir / "edges.parquet"
-    if not edges.exists():
-        msg = f"{str(edges)!r} does not exist; run `python -m pipeline graph` first."
-        raise InputFileError(msg)
-    streets = sorted({n for n in pd.read_parquet(edges, columns=["name"])["name"].dropna() if str(n).strip()})
+    edges = read_edges(graph_dir, ("name",))
+    streets = sorted({n for n in edges["name"].dropna() if str(n).strip()})
     names = list(streets)
     for fname, cols in (("pois.parquet", ["name", "brand"]), ("buildings.parquet", ["name"])):
         p = graph_dir / fname
@@ -143,13 +146,12 @@ def region_names(graph_dir: str | Path) -> tuple[list[str], list[str]]:
 
 
 def _parquet_columns(path: Path) -> list[str]:
-    import pyarrow.parquet as pq
-
     return pq.read_schema(path).names
 
 
 def _street_regex(streets: list[str]) -> re.Pattern | None:
-    names = sorted({unicodedata.normalize("NFC", s).strip() for s in streets if s and s.strip()}, key=len, reverse=True)
+    names = sorted({unicodedata.normalize("NFC", s).strip() for s in streets if s and s.strip()},
+                   key=len, reverse=True)
     if not names:
         return None
     alternation = "|".join(re.escape(n) for n in names)
@@ -167,6 +169,8 @@ _LINGUA_LANGUAGES = (
 
 
 class _LanguageCheck:
+    """lingua's detector over the languages a description is likely to be in (section 3.2.2: English only)."""
+
     def __init__(self):
         from lingua import Language, LanguageDetectorBuilder
 
@@ -189,8 +193,6 @@ REQUIRED = ("description_id", "route_id", "worker_id", "landmarks", "directions"
 
 def validate_descriptions(records: list[dict], *, where: str) -> None:
     """Check the fields curation needs, padding short lists with empty texts; report every problem at once."""
-    from core.errors import InputFileError
-
     problems = []
     seen = set()
     for i, r in enumerate(records, 1):
@@ -201,7 +203,8 @@ def validate_descriptions(records: list[dict], *, where: str) -> None:
         for f in FIELDS:
             v = r[f]
             if not isinstance(v, list) or len(v) > N_SEGMENTS or not all(x is None or isinstance(x, str) for x in v):
-                problems.append(f"record {i} ({r['description_id']!r}) {f} must be a list of at most {N_SEGMENTS} strings, got {v!r}")
+                problems.append(f"record {i} ({r['description_id']!r}) {f} must be a list of at most "
+                                f"{N_SEGMENTS} strings, got {v!r}")
             elif len(v) < N_SEGMENTS:
                 # A submission with unanswered boxes is kept: the missing texts are flagged ``empty``.
                 r[f] = [*v, *([""] * (N_SEGMENTS - len(v)))]
@@ -228,10 +231,6 @@ def curate_descriptions(
     progress: bool = True,
 ) -> list[dict]:
     """Clean, correct, flag and assemble each description; return the curated records."""
-    from tqdm import tqdm
-
-    from ._spell import clean_text, words
-
     street_re = _street_regex(streets)
     lang = _LanguageCheck()
     out = []
@@ -268,9 +267,8 @@ def curate_descriptions(
             conf = lang.english_confidence(plain)
             if conf < config.english_min_confidence:
                 detected = lang.detect(plain)
-                flags.append(
-                    {"flag": "non_english", "field": None, "index": None, "detail": f"{detected} (English confidence {conf:.2f})"}
-                )
+                flags.append({"flag": "non_english", "field": None, "index": None,
+                              "detail": f"{detected} (English confidence {conf:.2f})"})
         rec["cleanup"] = cleanup
         rec["corrections"] = corrections
         rec["corrector"] = corrector.name
@@ -279,8 +277,12 @@ def curate_descriptions(
         out.append(rec)
     _flag_duplicates(out, config)
     for rec in out:
-        rec["flags"].sort(key=lambda fl: (FLAGS.index(fl["flag"]), fl["field"] or "", -1 if fl["index"] is None else fl["index"]))
+        rec["flags"].sort(key=_flag_order)
     return out
+
+
+def _flag_order(fl: dict) -> tuple:
+    return FLAGS.index(fl["flag"]), fl["field"] or "", -1 if fl["index"] is None else fl["index"]
 
 
 _MAX_LISTED = 5
@@ -288,6 +290,25 @@ _MAX_LISTED = 5
 
 def _flag_duplicates(records: list[dict], config: CurateConfig) -> None:
     """Flag descriptions (or long field texts) that another worker also wrote."""
+    whole, field = _duplicate_candidates(records, config)
+    for members in whole.values():
+        group = _by_workers(records, members)
+        if group is None:
+            continue
+        for i in members:
+            records[i]["flags"].append({"flag": "duplicate", "field": None, "index": None,
+                                        "detail": "same description as " + _others_of(records, i, group)})
+    for members in field.values():
+        group = _by_workers(records, [i for i, _, _ in members])
+        if group is None:
+            continue
+        for i, f, idx in members:
+            records[i]["flags"].append({"flag": "duplicate", "field": f, "index": idx,
+                                        "detail": "same text as " + _others_of(records, i, group)})
+
+
+def _duplicate_candidates(records: list[dict], config: CurateConfig):
+    """Records by their whole normalised text, and (record, field, index) by each long field text."""
     whole: dict[str, list[int]] = defaultdict(list)
     field: dict[str, list[tuple[int, str, int]]] = defaultdict(list)
     for i, rec in enumerate(records):
@@ -299,31 +320,25 @@ def _flag_duplicates(records: list[dict], config: CurateConfig) -> None:
                 k = _norm_key(t)
                 if len(k.split()) >= config.duplicate_min_words:
                     field[k].append((i, f, idx))
-    def others_of(i: int, group: list[tuple[str, str]]) -> str:
-        # The first few description ids by other workers (a popular phrase can repeat thousands of times).
-        w = records[i]["worker_id"]
-        ids, n = [], 0
-        for did, wid in group:
-            if wid != w:
-                n += 1
-                if len(ids) < _MAX_LISTED:
-                    ids.append(did)
-        return ", ".join(ids) + (f" and {n - len(ids):,} more" if n > len(ids) else "")
+    return whole, field
 
-    for members in whole.values():
-        group = sorted({(str(records[i]["description_id"]), str(records[i]["worker_id"])) for i in members})
-        if len({wid for _, wid in group}) < 2:
-            continue
-        for i in members:
-            records[i]["flags"].append({"flag": "duplicate", "field": None, "index": None,
-                                        "detail": "same description as " + others_of(i, group)})
-    for members in field.values():
-        group = sorted({(str(records[i]["description_id"]), str(records[i]["worker_id"])) for i, _, _ in members})
-        if len({wid for _, wid in group}) < 2:
-            continue
-        for i, f, idx in members:
-            records[i]["flags"].append({"flag": "duplicate", "field": f, "index": idx,
-                                        "detail": "same text as " + others_of(i, group)})
+
+def _by_workers(records: list[dict], members: list[int]) -> list[tuple[str, str]] | None:
+    """The sorted (description id, worker id) pairs of ``members``; None when one worker wrote them all."""
+    group = sorted({(str(records[i]["description_id"]), str(records[i]["worker_id"])) for i in members})
+    return group if len({wid for _, wid in group}) >= 2 else None
+
+
+def _others_of(records: list[dict], i: int, group: list[tuple[str, str]]) -> str:
+    """The first few description ids by other workers (a popular phrase can repeat thousands of times)."""
+    w = records[i]["worker_id"]
+    ids, n = [], 0
+    for did, wid in group:
+        if wid != w:
+            n += 1
+            if len(ids) < _MAX_LISTED:
+                ids.append(did)
+    return ", ".join(ids) + (f" and {n - len(ids):,} more" if n > len(ids) else "")
 
 
 # --------------------------------------------------------------------------- report
@@ -337,7 +352,8 @@ def curation_report(records: list[dict], *, corrector_reason: str) -> dict:
     for rec in records:
         w = workers.setdefault(
             str(rec["worker_id"]),
-            {"descriptions": 0, "corrections": 0, "cleaned": 0, "flags": Counter(), "review": Counter(), "source": Counter()},
+            {"descriptions": 0, "corrections": 0, "cleaned": 0, "flags": Counter(), "review": Counter(),
+             "source": Counter()},
         )
         w["descriptions"] += 1
         w["corrections"] += len(rec["corrections"])
@@ -398,44 +414,28 @@ def report_markdown(report: dict) -> str:
     lines += ["", "## Per worker", "", "| worker | descriptions | corrections | " + " | ".join(FLAGS) + " |",
               "|---|---:|---:|" + "---:|" * len(FLAGS)]
     for wid, w in report["per_worker"].items():
-        lines.append(
-            f"| {wid} | {w['descriptions']:,} | {w['corrections']:,} | " + " | ".join(f"{w['flags'][k]:,}" for k in FLAGS) + " |"
-        )
+        counts = " | ".join(f"{w['flags'][k]:,}" for k in FLAGS)
+        lines.append(f"| {wid} | {w['descriptions']:,} | {w['corrections']:,} | {counts} |")
     return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------- stage
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--region", required=True, help="region config name (data/regions/<name>.toml) or path")
-    parser.add_argument("--descriptions", type=Path, default=None, help="descriptions JSONL (default data/<region>/crowd/descriptions.jsonl)")
-    parser.add_argument("--graph", type=Path, default=None, help="graph folder for the protected names (default data/<region>/graph)")
-    parser.add_argument("--out", type=Path, default=None, help="output folder (default data/<region>/curated)")
-    parser.add_argument("--corrector", choices=["auto", "languagetool", "offline"], default=None,
-                        help="spelling corrector (default: [curate] corrector, else auto: LanguageTool when "
-                             "LANGUAGETOOL_URL or a local server is available, else offline symspellpy)")
+def curate_stage(cfg: CurateConfig, *, descriptions: Path, graph_dir: Path, out_dir: Path,
+                 corrector_mode: str | None = None) -> dict:
+    """Curate a region's crowd descriptions into ``out_dir``; return the report.
 
-
-def run(args: argparse.Namespace) -> int:
-    from core import io as _io
-    from core.errors import InputFileError
-    from ._spell import make_corrector, protected_vocabulary
-    from .config import dataclass_from_section, load_region
-
-    region = load_region(args.region)
-    cfg = dataclass_from_section(CurateConfig, region.section("curate"), where=f"{region._where()} [curate]")
-    base = region.out_dir
-    desc_path = args.descriptions or base / "crowd" / "descriptions.jsonl"
-    out_dir = args.out or base / "curated"
-    records = _io.read_jsonl(desc_path)
+    ``corrector_mode`` overrides ``cfg.corrector`` (``auto``, ``languagetool`` or ``offline``).
+    """
+    records = read_jsonl_artifact(descriptions, hint="make them with `make descriptions` (or fix --descriptions)")
     if not records:
-        msg = f"{str(desc_path)!r} holds no descriptions; export them from the annotation app first."
+        msg = f"{str(descriptions)!r} holds no descriptions; export them from the annotation app first."
         raise InputFileError(msg)
-    validate_descriptions(records, where=str(desc_path))
-    streets, names = region_names(args.graph or base / "graph")
+    validate_descriptions(records, where=str(descriptions))
+    streets, names = region_names(graph_dir)
     protected = protected_vocabulary(names)
-    corrector, reason = make_corrector(protected, mode=args.corrector or cfg.corrector)
+    corrector, reason = make_corrector(protected, mode=corrector_mode or cfg.corrector)
     try:
         curated = curate_descriptions(records, streets=streets, protected=protected, corrector=corrector, config=cfg)
     finally:
@@ -452,4 +452,4 @@ def run(args: argparse.Namespace) -> int:
         f"{report['descriptions_flagged']:,}",
         ", ".join(f"{k} {v:,}" for k, v in report["flags"].items() if v) or "none", out_dir,
     )
-    return 0
+    return report

@@ -10,20 +10,25 @@ node can reach every other node.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from tqdm import tqdm
 
 from core.errors import EmptyRegionError, InputFileError
-from core.geo import bearing_deg, haversine_m
+from core.geo import LocalProjection, bearing_deg, haversine_m
 from core.io import atomic_path, write_json, write_parquet
+from navigation.graph import Graph
+
+from ._graphml import write_graphml
 from .config import NetworkConfig
-from .osm import OSMExtract
+from .osm import OSMExtract, buildings_frame, points_frame
 
 log = logging.getLogger(__name__)
 
@@ -37,11 +42,17 @@ _IMPLIED_ONEWAY_HIGHWAY = {"motorway"}
 
 @dataclass
 class CityGraph:
-    """A directed graph with contiguous node ids ``0..N-1``."""
+    """A directed graph with contiguous node ids ``0..N-1``: the frames the graph stage writes, and their stats.
+
+    The frames carry everything the later stages read (OSM ids, road names,
+    intersections). For planning on the graph, :meth:`csr` hands out the
+    project's one adjacency structure, :class:`navigation.graph.Graph`.
+    """
 
     nodes: pd.DataFrame  # node_id, lat, lon, is_intersection, degree, out_bearings, osm_id
     edges: pd.DataFrame  # u, v, length_m, bearing_deg, way_id, highway, name
     stats: dict
+    _csr: Graph | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def read(cls, graph_dir: str | Path) -> "CityGraph":
@@ -56,15 +67,11 @@ class CityGraph:
             raise InputFileError(msg) from e
         return cls(nodes, edges, stats)
 
-    def csr(self):
-        """Return (indptr, indices, weights) of the out-edges, sorted by source."""
-        n = len(self.nodes)
-        order = np.lexsort((self.edges["v"].to_numpy(), self.edges["u"].to_numpy()))
-        u = self.edges["u"].to_numpy()[order]
-        indptr = np.zeros(n + 1, dtype=np.int64)
-        np.add.at(indptr, u + 1, 1)
-        np.cumsum(indptr, out=indptr)
-        return indptr, self.edges["v"].to_numpy()[order].astype(np.int64), self.edges["length_m"].to_numpy()[order]
+    def csr(self) -> Graph:
+        """Return the graph as the shared CSR :class:`navigation.graph.Graph` (built on first use, then kept)."""
+        if self._csr is None:
+            self._csr = Graph(self.nodes, self.edges)
+        return self._csr
 
 
 def _is_oneway(tags: dict, ignore: bool) -> int:
@@ -85,8 +92,6 @@ def _is_oneway(tags: dict, ignore: bool) -> int:
 
 def graph_from_osm(ext: OSMExtract, network: NetworkConfig = NetworkConfig(), *, progress: bool = True) -> CityGraph:
     """Build the densified directed graph from an OSM extract."""
-    from tqdm import tqdm
-
     allowed = set(network.highway)
     roads = [w for w in ext.roads if w.tags.get("highway") in allowed and w.tags.get("area") != "yes"]
     if not roads:
@@ -255,9 +260,6 @@ def graph_from_osm(ext: OSMExtract, network: NetworkConfig = NetworkConfig(), *,
 
 def _largest_scc(n: int, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, int]:
     """Return a mask of the largest strongly connected component and the count dropped."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     m = coo_matrix((np.ones(len(u), dtype=np.int8), (u, v)), shape=(n, n)).tocsr()
     _, labels = connected_components(m, directed=True, connection="strong")
     sizes = np.bincount(labels)
@@ -267,9 +269,6 @@ def _largest_scc(n: int, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, int]
 
 def write_graph(g: CityGraph, ext: OSMExtract, out_dir: str | Path, *, region: str | None = None) -> None:
     """Write nodes, edges, ``graph.graphml``, features, stats and the map PNG into ``out_dir``."""
-    from ._graphml import write_graphml
-    from .osm import buildings_frame, points_frame
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bld = buildings_frame(ext)
@@ -278,7 +277,8 @@ def write_graph(g: CityGraph, ext: OSMExtract, out_dir: str | Path, *, region: s
     write_parquet(out / "buildings.parquet", bld)
     write_parquet(out / "pois.parquet", pois)
     write_parquet(out / "trees.parquet", trees)
-    stats = {**g.stats, "region": region, "buildings": len(bld), "pois": len(pois), "named_pois": int(pois["name"].notna().sum()), "trees": len(trees)}
+    stats = {**g.stats, "region": region, "buildings": len(bld), "pois": len(pois),
+             "named_pois": int(pois["name"].notna().sum()), "trees": len(trees)}
     g.stats = stats
     write_parquet(out / "nodes.parquet", g.nodes)
     write_parquet(out / "edges.parquet", g.edges)
@@ -289,15 +289,14 @@ def write_graph(g: CityGraph, ext: OSMExtract, out_dir: str | Path, *, region: s
     write_json(out / "stats.json", stats)
 
 
-def plot_graph(g: CityGraph, path: str | Path, *, buildings=None, pois=None, routes=None, clusters=None, title=None) -> None:
+def plot_graph(g: CityGraph, path: str | Path, *, buildings=None, pois=None, routes=None, clusters=None,
+               title=None) -> None:
     """Draw the graph (and optionally buildings, POIs, clusters and routes) to a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
-
-    from core.geo import LocalProjection
 
     nodes = g.nodes
     proj = LocalProjection(nodes["lat"].mean(), nodes["lon"].mean())
@@ -350,54 +349,3 @@ def plot_graph(g: CityGraph, path: str | Path, *, buildings=None, pois=None, rou
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--osm", type=Path, help="OSM file (.osm, .osm.bz2, .osm.pbf, .json, .json.gz); default: the region's source from `make osm`")
-    parser.add_argument("--out", type=Path, help="output folder (default: data/<region>/graph)")
-    parser.add_argument("--region", help="region config for the network settings (default: helsinki when --osm is not given)")
-    parser.add_argument("--spacing-m", type=float, help="distance between atomic nodes in metres (default from the region, else 10)")
-    parser.add_argument("--highway", help="comma-separated highway classes to keep (default from the region)")
-    parser.add_argument("--ignore-oneway", action="store_true", default=None, help="make every way two-way (pedestrian graph)")
-
-
-def run(args) -> int:
-    from .config import load_region
-    from .osm import load_osm
-
-    cfg = load_region(args.region) if args.region or args.osm is None else None
-    network = cfg.network if cfg else NetworkConfig()
-    if args.spacing_m is not None:
-        if args.spacing_m <= 0:
-            from core.errors import ConfigError
-
-            raise ConfigError(f"--spacing-m must be positive, got {args.spacing_m!r}.")
-        network = replace(network, spacing_m=args.spacing_m)
-    if args.highway:
-        network = replace(network, highway=tuple(h.strip() for h in args.highway.split(",") if h.strip()))
-    if args.ignore_oneway:
-        network = replace(network, ignore_oneway=True)
-    osm_path = args.osm
-    if osm_path is None:
-        src = cfg.out_dir / "osm" / "source.json"
-        if not src.exists():
-            msg = f"{str(src)!r} does not exist; run `make osm REGION={cfg.name}` first or pass --osm FILE."
-            raise InputFileError(msg)
-        osm_path = Path(json.loads(src.read_text())["path"])
-    out = args.out or (cfg.out_dir / "graph" if cfg else None)
-    if out is None:
-        raise InputFileError("Pass --out DIR (or --region NAME) to say where the graph goes.")
-    ext = load_osm(osm_path)
-    g = graph_from_osm(ext, network, progress=not getattr(args, "quiet", False))
-    write_graph(g, ext, out, region=cfg.name if cfg else None)
-    s = g.stats
-    log.info(
-        "Built graph of %s nodes, %s edges, %.1f km of road, %s intersections, %.2f directions per node "
-        "(dropped %s nodes outside the largest strongly connected component) -> %s",
-        f"{s['nodes']:,}", f"{s['edges']:,}", s["road_km"], f"{s['intersections']:,}",
-        s["mean_navigable_directions"], f"{s['dropped_outside_largest_scc']['nodes']:,}", out,
-    )
-    return 0

@@ -32,7 +32,6 @@ triple and check that the chosen one is optimal (see :func:`objective_from_recor
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from collections import Counter
@@ -42,8 +41,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
 
 from core.errors import ConfigError, EmptyRegionError, InputFileError, Talk2NavError
+from core.geo import LocalProjection
+from core.io import atomic_path, write_jsonl
+
+from . import _select
+from .artifacts import read_edges, read_jsonl_artifact, read_nodes, read_pano_index
 
 log = logging.getLogger(__name__)
 
@@ -188,8 +193,6 @@ def select_landmarks(
 
     ``is_intersection`` is per route position; ``score_of`` maps pano ids to raw ranker scores.
     """
-    from . import _select
-
     m = len(nodes)
     length = float(cum_m[-1]) if m else 0.0
     positions = [p for p in range(1, m - 1) if pano_ids[p] is not None]
@@ -263,7 +266,8 @@ def objective_from_record(rec: dict[str, Any], landmarks: list[int]) -> float:
     a position that is not a candidate, or positions out of order).
     """
     cand = {c["position"]: c for c in rec["candidates"]}
-    if len(landmarks) != N_LANDMARKS or any(p not in cand for p in landmarks) or list(landmarks) != sorted(set(landmarks)):
+    if (len(landmarks) != N_LANDMARKS or any(p not in cand for p in landmarks)
+            or list(landmarks) != sorted(set(landmarks))):
         return float("-inf")
     cum = rec["cum_m"]
     pts = [0.0] + [cum[p] for p in landmarks] + [cum[-1]]
@@ -278,22 +282,6 @@ def objective_from_record(rec: dict[str, Any], landmarks: list[int]) -> float:
 
 # ---------------------------------------------------------------------------
 # Inputs
-
-
-def _read_parquet(path: Path, columns: list[str], what: str, hint: str) -> pd.DataFrame:
-    if not path.exists():
-        msg = f"{str(path)!r} does not exist; {hint}."
-        raise InputFileError(msg)
-    try:
-        df = pd.read_parquet(path)
-    except Exception as e:  # pyarrow raises several types for a corrupt file
-        msg = f"{str(path)!r} is not a readable Parquet file ({e}); {hint}."
-        raise InputFileError(msg) from e
-    missing = [c for c in columns if c not in df.columns]
-    if missing:
-        msg = f"{what} {str(path)!r} lacks column(s) {missing}; {hint}."
-        raise InputFileError(msg)
-    return df
 
 
 def read_scores_file(path: str | Path) -> pd.DataFrame:
@@ -331,10 +319,12 @@ def _check_scores(df: pd.DataFrame, where: str) -> pd.DataFrame:
         problems.append(f"{int(df['pano_id'].isna().sum()):,} row(s) have no pano_id")
     bad = df["score"].isna() | ~np.isfinite(df["score"].to_numpy(dtype=float, na_value=np.nan))
     if bad.any():
-        problems.append(f"{int(bad.sum()):,} score(s) are missing or not finite, e.g. pano {df.loc[bad, 'pano_id'].iloc[0]!r}")
+        problems.append(f"{int(bad.sum()):,} score(s) are missing or not finite, "
+                        f"e.g. pano {df.loc[bad, 'pano_id'].iloc[0]!r}")
     dup = df["pano_id"].duplicated(keep=False)
     if dup.any():
-        problems.append(f"pano {df.loc[dup, 'pano_id'].iloc[0]!r} and {int(dup.sum()) - 1:,} other row(s) repeat a pano_id")
+        problems.append(f"pano {df.loc[dup, 'pano_id'].iloc[0]!r} and {int(dup.sum()) - 1:,} other row(s) "
+                        "repeat a pano_id")
     if problems:
         msg = f"{where}: " + "; ".join(problems) + "."
         raise InputFileError(msg)
@@ -351,7 +341,8 @@ def ranker_scores(panos_dir: Path, ranker_dir: Path) -> pd.DataFrame:
         msg = f"No trained ranker in {str(ranker_dir)!r} (no model.pt); {hint}{also}."
         raise RankerMissingError(msg)
     try:
-        from ranking.score import scores_for
+        # Imported here: the ranker is optional (its code needs torch), and ranking imports the pipeline.
+        from ranking.score import scores_for  # noqa: PLC0415
     except ImportError as e:
         msg = f"The ranker code (ranking.score) cannot be imported ({e}); {hint}."
         raise RankerMissingError(msg) from e
@@ -371,9 +362,6 @@ def plot_landmarks(rec: dict[str, Any], *, nodes: pd.DataFrame, edges: pd.DataFr
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
     from PIL import Image
-
-    from core.geo import LocalProjection
-    from core.io import atomic_path
 
     by_id = nodes.set_index("node_id")
     lat = by_id.loc[rec["nodes"], "lat"].to_numpy(float)
@@ -403,7 +391,8 @@ def plot_landmarks(rec: dict[str, Any], *, nodes: pd.DataFrame, edges: pd.DataFr
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
-    inside = ((segs[..., 0] >= x0) & (segs[..., 0] <= x1) & (segs[..., 1] >= y0) & (segs[..., 1] <= y1)).any(axis=1)
+    inside = ((segs[..., 0] >= x0) & (segs[..., 0] <= x1)
+              & (segs[..., 1] >= y0) & (segs[..., 1] <= y1)).any(axis=1)
     ax.add_collection(LineCollection(segs[inside], colors="#bbbbbb", linewidths=0.8, zorder=1))
     ax.plot(x, y, color="#1f77b4", lw=2.5, zorder=2, label="route")
     on_int = by_id.loc[rec["nodes"], "is_intersection"].to_numpy(bool)
@@ -413,8 +402,9 @@ def plot_landmarks(rec: dict[str, Any], *, nodes: pd.DataFrame, edges: pd.DataFr
     lm = list(rec["landmarks"]) + [len(rec["nodes"]) - 1]
     for k, p in enumerate(lm):
         colour = "#d62728" if k == 3 else "#ff7f0e"
+        label = "destination (L4)" if k == 3 else ("landmark" if k == 0 else None)
         ax.scatter([x[p]], [y[p]], s=320, marker="*" if k == 3 else "o", color=colour,
-                   edgecolors="black", zorder=5, label="destination (L4)" if k == 3 else ("landmark" if k == 0 else None))
+                   edgecolors="black", zorder=5, label=label)
         ax.annotate(labels[k], (x[p], y[p]), xytext=(9, 9), textcoords="offset points", fontsize=13,
                     weight="bold", zorder=6, bbox={"boxstyle": "round,pad=0.2", "fc": "white", "alpha": 0.85})
     ax.set_xlabel("east (m)")
@@ -448,89 +438,62 @@ def plot_landmarks(rec: dict[str, Any], *, nodes: pd.DataFrame, edges: pd.DataFr
 
 
 # ---------------------------------------------------------------------------
-# CLI
+# The stage
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--region", default="helsinki", help="region config name or path (default: %(default)s)")
-    parser.add_argument("--graph", type=Path, help="graph dir with nodes.parquet and edges.parquet (default: data/<region>/graph)")
-    parser.add_argument("--routes", type=Path, help="routes.jsonl (default: data/<region>/routes.jsonl)")
-    parser.add_argument("--panos", type=Path, help="panos dir with index.parquet and sequences.jsonl (default: data/<region>/panos)")
-    parser.add_argument("--out", type=Path, help="output landmarks.jsonl (default: data/<region>/landmarks.jsonl)")
-    parser.add_argument("--scores", type=Path, help="Parquet or CSV with columns pano_id, score; overrides the ranker")
-    parser.add_argument("--ranker", type=Path, help="trained ranker dir (default: data/<region>/ranker)")
-    parser.add_argument("--solver", choices=["exact", "greedy"], help="selection solver (default: config, else exact)")
-    parser.add_argument("--min-gap-m", type=float, help="smallest admissible gap in metres (default: config)")
-    parser.add_argument("--plots", type=int, help="draw a PNG for the first N selected routes (default: config, else 6)")
+@dataclass(frozen=True)
+class StagePaths:
+    """What the landmarks stage reads and writes (the command line's --graph, --routes, --panos, --out ...)."""
+
+    graph_dir: Path
+    routes: Path
+    panos_dir: Path
+    out: Path
+    #: A table of ``pano_id, score`` to use instead of the ranker, or None.
+    scores: Path | None = None
+    #: The trained ranker to score the views with when ``scores`` is None.
+    ranker_dir: Path | None = None
+
+    @property
+    def skipped(self) -> Path:
+        """``landmarks_skipped.jsonl`` beside the output: the routes skipped and why."""
+        return self.out.with_name(f"{self.out.stem}_skipped{self.out.suffix or '.jsonl'}")
 
 
-def _config(args) -> tuple[LandmarksConfig, Path]:
-    from .config import dataclass_from_section, load_region
-
-    region = load_region(args.region)
-    where = f"{region.path} [landmarks]"
-    cfg = dataclass_from_section(LandmarksConfig, region.section("landmarks"), where=where)
-    over = {}
-    if args.solver is not None:
-        over["solver"] = args.solver
-    if args.min_gap_m is not None:
-        over["min_gap_m"] = args.min_gap_m
-    if args.plots is not None:
-        over["plots"] = args.plots
-    cfg = replace(cfg, **over).validated(where if not over else f"{where} with command-line overrides")
-    return cfg, region.out_dir
+#: What to do when the panorama files are missing or stale.
+PANOS_HINT = "attach panoramas with the panos stage (`make panos`)"
 
 
-def run(args) -> int:
-    from tqdm import tqdm
-
-    from core.io import read_jsonl, write_jsonl
-
-    t0 = time.perf_counter()
-    cfg, out_dir = _config(args)
-    graph_dir = args.graph or out_dir / "graph"
-    routes_path = args.routes or out_dir / "routes.jsonl"
-    panos_dir = args.panos or out_dir / "panos"
-    out = args.out or out_dir / "landmarks.jsonl"
-    skipped_path = out.with_name(f"{out.stem}_skipped{out.suffix or '.jsonl'}")
-
-    graph_hint = "build it with the graph stage (`make graph`)"
-    nodes = _read_parquet(graph_dir / "nodes.parquet", ["node_id", "lat", "lon", "is_intersection"], "graph nodes", graph_hint)
-    edges = _read_parquet(graph_dir / "edges.parquet", ["u", "v", "length_m"], "graph edges", graph_hint)
-    if not routes_path.exists():
-        msg = f"{str(routes_path)!r} does not exist; sample routes first (`make routes`)."
-        raise InputFileError(msg)
-    routes = read_jsonl(routes_path)
+def _read_routes(path: Path) -> list[dict]:
+    routes = read_jsonl_artifact(path, hint="sample routes first (`make routes`)")
     if not routes:
-        msg = f"{str(routes_path)!r} holds no routes; sample routes first (`make routes`)."
+        msg = f"{str(path)!r} holds no routes; sample routes first (`make routes`)."
         raise EmptyRegionError(msg)
-    panos_hint = "attach panoramas with the panos stage (`make panos`)"
-    index = _read_parquet(panos_dir / "index.parquet", ["pano_id", "node_id"], "panorama index", panos_hint)
-    seq_path = panos_dir / "sequences.jsonl"
-    if not seq_path.exists():
-        msg = f"{str(seq_path)!r} does not exist; {panos_hint}."
-        raise InputFileError(msg)
-    sequences = {r["route_id"]: r for r in read_jsonl(seq_path)}
+    return routes
 
-    is_int = np.zeros(int(nodes["node_id"].max()) + 1, dtype=bool)
-    is_int[nodes["node_id"].to_numpy(np.int64)] = nodes["is_intersection"].to_numpy(bool)
-    lengths = EdgeLengths(edges)
-    known_panos = set(index["pano_id"].astype(str))
 
-    # Pair each route with its imagery; collect every problem before reporting.
+def _pair_with_views(routes: list[dict], paths: StagePaths,
+                     known_panos: set[str]) -> tuple[list[tuple[dict, list]], int]:
+    """Pair each route with its views (``sequences.jsonl``), collecting every mismatch before reporting.
+
+    Returns the (route, pano ids) pairs and the number of candidate views (views at intermediate nodes).
+    """
+    seq_path = paths.panos_dir / "sequences.jsonl"
+    sequences = {r["route_id"]: r for r in read_jsonl_artifact(seq_path, hint=PANOS_HINT)}
     problems, jobs, seen = [], [], set()
     for k, r in enumerate(routes, 1):
         rid = r.get("route_id")
         if not isinstance(rid, str) or not isinstance(r.get("nodes"), list):
-            msg = f"{str(routes_path)!r} line {k} lacks a route_id string or a nodes list; regenerate it."
+            msg = f"{str(paths.routes)!r} line {k} lacks a route_id string or a nodes list; regenerate it."
             raise InputFileError(msg)
         if rid in seen:
-            msg = f"{str(routes_path)!r} repeats route_id {rid!r} (line {k}); regenerate it."
+            msg = f"{str(paths.routes)!r} repeats route_id {rid!r} (line {k}); regenerate it."
             raise InputFileError(msg)
         seen.add(rid)
         seq = sequences.get(rid)
         pano_ids = seq.get("pano_ids") if seq else None
-        if seq is not None and (list(seq.get("nodes", [])) != list(r["nodes"]) or len(pano_ids or []) != len(r["nodes"])):
+        if seq is not None and (list(seq.get("nodes", [])) != list(r["nodes"])
+                                or len(pano_ids or []) != len(r["nodes"])):
             problems.append(f"route {rid!r} has different nodes in {str(seq_path)!r}")
             continue
         if pano_ids is None:
@@ -542,33 +505,47 @@ def run(args) -> int:
         jobs.append((r, pano_ids))
     if problems:
         more = f" (and {len(problems) - 3:,} more)" if len(problems) > 3 else ""
-        msg = f"{str(panos_dir)!r} does not match {str(routes_path)!r}: " + "; ".join(problems[:3]) + more + f"; {panos_hint} again."
+        msg = (f"{str(paths.panos_dir)!r} does not match {str(paths.routes)!r}: " + "; ".join(problems[:3]) + more
+               + f"; {PANOS_HINT} again.")
         raise InputFileError(msg)
     n_views = sum(sum(p is not None for p in ids[1:-1]) for _, ids in jobs)
     if n_views == 0:
-        msg = (f"None of the {len(routes):,} routes in {str(routes_path)!r} has a view at an intermediate node "
-               f"in {str(seq_path)!r}; {panos_hint}, and check its missing.jsonl.")
+        msg = (f"None of the {len(routes):,} routes in {str(paths.routes)!r} has a view at an intermediate node "
+               f"in {str(seq_path)!r}; {PANOS_HINT}, and check its missing.jsonl.")
         raise EmptyRegionError(msg)
+    return jobs, n_views
 
-    if args.scores is not None:
-        scores = read_scores_file(args.scores)
-        where = f"--scores file {str(args.scores)!r}"
+
+def _score_views(paths: StagePaths, known_panos: set[str], jobs: list[tuple[dict, list]]) -> dict[str, float]:
+    """Every candidate view's raw score, from the --scores table or the trained ranker."""
+    if paths.scores is not None:
+        scores = read_scores_file(paths.scores)
+        where = f"--scores file {str(paths.scores)!r}"
         unknown = sorted(set(scores["pano_id"]) - known_panos)
         if unknown:
-            msg = (f"{where} names {len(unknown):,} pano id(s) that are not in {str(panos_dir / 'index.parquet')!r}, "
+            index = paths.panos_dir / "index.parquet"
+            msg = (f"{where} names {len(unknown):,} pano id(s) that are not in {str(index)!r}, "
                    f"e.g. {unknown[0]!r}; score the views of this panos dir.")
             raise InputFileError(msg)
     else:
-        ranker_dir = args.ranker or out_dir / "ranker"
-        scores = ranker_scores(panos_dir, ranker_dir)
-        where = f"the ranker in {str(ranker_dir)!r}"
+        scores = ranker_scores(paths.panos_dir, paths.ranker_dir)
+        where = f"the ranker in {str(paths.ranker_dir)!r}"
     score_of = dict(zip(scores["pano_id"], scores["score"].astype(float)))
     needed = {p for _, ids in jobs for p in ids[1:-1] if p is not None}
     unscored = sorted(needed - score_of.keys())
     if unscored:
-        msg = f"{where} has no score for {len(unscored):,} of the {len(needed):,} candidate views, e.g. {unscored[0]!r}."
+        msg = (f"{where} has no score for {len(unscored):,} of the {len(needed):,} candidate views, "
+               f"e.g. {unscored[0]!r}.")
         raise InputFileError(msg)
+    return score_of
 
+
+def _select_all(jobs: list[tuple[dict, list]], nodes: pd.DataFrame, edges: pd.DataFrame,
+                score_of: dict[str, float], cfg: LandmarksConfig) -> tuple[list[dict], list[Skip]]:
+    """Run :func:`select_landmarks` on every route; return the records and the skips."""
+    is_int = np.zeros(int(nodes["node_id"].max()) + 1, dtype=bool)
+    is_int[nodes["node_id"].to_numpy(np.int64)] = nodes["is_intersection"].to_numpy(bool)
+    lengths = EdgeLengths(edges)
     records, skips = [], []
     for r, pano_ids in tqdm(jobs, desc="landmarks", unit="route", leave=False):
         node_list = [int(x) for x in r["nodes"]]
@@ -581,6 +558,24 @@ def run(args) -> int:
         cum = lengths.along(node_list, route_id=r["route_id"])
         res = select_landmarks(r["route_id"], node_list, pano_ids, cum, is_int[node_list], score_of, cfg)
         (skips if isinstance(res, Skip) else records).append(res)
+    return records, skips
+
+
+def choose_landmarks(cfg: LandmarksConfig, paths: StagePaths) -> list[dict]:
+    """Run the landmarks stage: check the inputs, choose every route's landmarks, write them and the plots.
+
+    Returns the written records. Every problem with the inputs raises one
+    :class:`~core.errors.InputFileError` (or ``EmptyRegionError``) and writes nothing.
+    """
+    t0 = time.perf_counter()
+    nodes = read_nodes(paths.graph_dir, ("node_id", "lat", "lon", "is_intersection"))
+    edges = read_edges(paths.graph_dir)
+    routes = _read_routes(paths.routes)
+    index = read_pano_index(paths.panos_dir, ("pano_id", "node_id"))
+    known_panos = set(index["pano_id"].astype(str))
+    jobs, n_views = _pair_with_views(routes, paths, known_panos)
+    score_of = _score_views(paths, known_panos, jobs)
+    records, skips = _select_all(jobs, nodes, edges, score_of, cfg)
 
     reasons = Counter(s.reason for s in skips)
     if not records:
@@ -588,14 +583,13 @@ def run(args) -> int:
         msg = (f"No route of {len(routes):,} can hold {N_LANDMARKS} landmarks ({why}); "
                f"lower --min-gap-m (now {cfg.min_gap_m:g} m) or attach more imagery.")
         raise EmptyRegionError(msg)
-    write_jsonl(out, records)
-    write_jsonl(skipped_path, [s.record() for s in skips])
+    write_jsonl(paths.out, records)
+    write_jsonl(paths.skipped, [s.record() for s in skips])
 
     n_plots = min(cfg.plots, len(records))
-    if n_plots:
-        plot_dir = out.parent / "landmark_plots"
-        for rec in records[:n_plots]:
-            plot_landmarks(rec, nodes=nodes, edges=edges, index=index, panos_dir=panos_dir,
+    plot_dir = paths.out.parent / "landmark_plots"
+    for rec in records[:n_plots]:
+        plot_landmarks(rec, nodes=nodes, edges=edges, index=index, panos_dir=paths.panos_dir,
                        out=plot_dir / f"{rec['route_id']}.png")
 
     skip_txt = ", ".join(f"{k} {v:,}" for k, v in reasons.most_common()) or "none"
@@ -603,5 +597,5 @@ def run(args) -> int:
     log.info("Chose %d landmarks on %s of %s routes from %s candidate views (%s solver, mean objective %.3f; "
              "skipped: %s; %s plots) in %.1f s -> %s",
              N_LANDMARKS, f"{len(records):,}", f"{len(routes):,}", f"{n_views:,}", cfg.solver, mean_obj,
-             skip_txt, f"{n_plots:,}", time.perf_counter() - t0, out)
-    return 0
+             skip_txt, f"{n_plots:,}", time.perf_counter() - t0, paths.out)
+    return records

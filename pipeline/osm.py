@@ -9,20 +9,28 @@ file, or Overpass) and records which file the later stages read.
 from __future__ import annotations
 
 import bz2
+import contextlib
 import gzip
+import io
 import json
 import logging
 import math
 import re
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from shapely.geometry import Polygon
 
-from core.errors import EmptyRegionError, InputFileError
+from core.errors import ConfigError, EmptyRegionError, InputFileError
 from core.io import write_json
+
+from .artifacts import RegionPaths
+from .config import RegionConfig
+from .overpass import run_osm_stage
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +170,22 @@ def _read_osm_xml(path: Path) -> list[dict]:
 
 def _extract_from_elements(elements: list[dict], source: str) -> OSMExtract:
     """Split Overpass-style elements into roads, buildings, POIs and trees."""
+    coords, ways = _index_elements(elements)
+    roads, way_buildings, way_pois, missing_refs = _way_features(ways, coords)
+    node_pois, trees, relation_buildings = _node_and_relation_features(elements, ways, coords)
+    if missing_refs:
+        log.debug("%s: %d road vertices had no coordinates and were skipped", source, missing_refs)
+    return OSMExtract(
+        roads=roads,
+        buildings=pd.DataFrame(way_buildings + relation_buildings, columns=["osm_id", "ring", "tags"]),
+        pois=pd.DataFrame(way_pois + node_pois, columns=["osm_id", "lat", "lon", "category", "kind", "name", "brand"]),
+        trees=pd.DataFrame(trees, columns=["osm_id", "lat", "lon"]),
+        source=source,
+    )
+
+
+def _index_elements(elements: list[dict]) -> tuple[dict[int, tuple[float, float]], dict[int, dict]]:
+    """Return every node's (lat, lon) and every way by id."""
     coords: dict[int, tuple[float, float]] = {}
     ways: dict[int, dict] = {}
     for el in elements:
@@ -176,66 +200,82 @@ def _extract_from_elements(elements: list[dict], source: str) -> OSMExtract:
                 for ref, g in zip(el["nodes"], geom):
                     if g:
                         coords.setdefault(ref, (g["lat"], g["lon"]))
+    return coords, ways
 
+
+def _known_refs(way: dict, coords: dict) -> list[int]:
+    """The way's node refs that have coordinates, in order."""
+    return [r for r in way.get("nodes", []) if r in coords]
+
+
+def _footprint(osm_id: int, refs: list[int], coords: dict, tags: dict) -> dict | None:
+    """A building row for a closed ring of refs (rings are (lon, lat)), or None for an open way."""
+    if len(refs) >= 4 and refs[0] == refs[-1]:
+        return {"osm_id": osm_id, "ring": [(coords[r][1], coords[r][0]) for r in refs], "tags": tags}
+    return None
+
+
+def _poi_category(tags: dict) -> str | None:
+    return next((k for k in POI_KEYS if k in tags), None)
+
+
+def _way_features(ways: dict[int, dict], coords: dict) -> tuple[list[RoadWay], list[dict], list[dict], int]:
+    """Roads, building footprints and POIs drawn as ways; plus how many road vertices had no coordinates."""
     roads: list[RoadWay] = []
-    bld_rows: list[dict] = []
-    poi_rows: list[dict] = []
-    tree_rows: list[dict] = []
+    buildings: list[dict] = []
+    pois: list[dict] = []
     missing_refs = 0
-
-    def way_coords(w: dict):
-        refs = [r for r in w.get("nodes", []) if r in coords]
-        return refs, len(w.get("nodes", [])) - len(refs)
-
     for wid, w in ways.items():
         tags = w.get("tags") or {}
+        if not tags:  # an untagged way (a relation member printed by `out skel`) is no feature itself
+            continue
+        refs = _known_refs(w, coords)
         if "highway" in tags:
-            refs, miss = way_coords(w)
-            missing_refs += miss
+            missing_refs += len(w.get("nodes", [])) - len(refs)
             if len(refs) >= 2:
                 ll = np.array([coords[r] for r in refs], dtype=float)
                 roads.append(RoadWay(wid, np.array(refs, dtype=np.int64), ll[:, 0], ll[:, 1], tags))
-        if "building" in tags:
-            refs, _ = way_coords(w)
-            if len(refs) >= 4 and refs[0] == refs[-1]:
-                bld_rows.append({"osm_id": wid, "ring": [(coords[r][1], coords[r][0]) for r in refs], "tags": tags})
-        cat = next((k for k in POI_KEYS if k in tags), None)
-        if cat is not None:
-            refs, _ = way_coords(w)
-            if refs:
-                ll = np.array([coords[r] for r in refs], dtype=float)
-                poi_rows.append(_poi_row(wid, ll[:, 0].mean(), ll[:, 1].mean(), tags, cat))
+        row = _footprint(wid, refs, coords, tags) if "building" in tags else None
+        if row is not None:
+            buildings.append(row)
+        cat = _poi_category(tags)
+        if cat is not None and refs:
+            ll = np.array([coords[r] for r in refs], dtype=float)
+            pois.append(_poi_row(wid, ll[:, 0].mean(), ll[:, 1].mean(), tags, cat))
+    return roads, buildings, pois, missing_refs
 
+
+def _node_and_relation_features(elements: list[dict], ways: dict[int, dict],
+                                coords: dict) -> tuple[list[dict], list[dict], list[dict]]:
+    """POIs and trees drawn as nodes, and the footprints of multipolygon building relations."""
+    pois: list[dict] = []
+    trees: list[dict] = []
+    buildings: list[dict] = []
     for el in elements:
         t = el.get("type")
         tags = el.get("tags") or {}
         if t == "node" and tags and "lat" in el:
-            cat = next((k for k in POI_KEYS if k in tags), None)
+            cat = _poi_category(tags)
             if cat is not None:
-                poi_rows.append(_poi_row(el["id"], el["lat"], el["lon"], tags, cat))
+                pois.append(_poi_row(el["id"], el["lat"], el["lon"], tags, cat))
             if tags.get("natural") == "tree":
-                tree_rows.append({"osm_id": el["id"], "lat": el["lat"], "lon": el["lon"]})
+                trees.append({"osm_id": el["id"], "lat": el["lat"], "lon": el["lon"]})
         elif t == "relation" and "building" in tags and tags.get("type") == "multipolygon":
-            # A multipolygon building: each closed outer member way is a footprint.
-            for m in el.get("members", []):
-                w = ways.get(m.get("ref")) if m.get("type") == "way" else None
-                if w is None or m.get("role") not in ("outer", ""):
-                    continue
-                refs, _ = way_coords(w)
-                if len(refs) >= 4 and refs[0] == refs[-1]:
-                    merged = {**(w.get("tags") or {}), **tags}
-                    bld_rows.append(
-                        {"osm_id": el["id"], "ring": [(coords[r][1], coords[r][0]) for r in refs], "tags": merged}
-                    )
-    if missing_refs:
-        log.debug("%s: %d road vertices had no coordinates and were skipped", source, missing_refs)
-    return OSMExtract(
-        roads=roads,
-        buildings=pd.DataFrame(bld_rows, columns=["osm_id", "ring", "tags"]),
-        pois=pd.DataFrame(poi_rows, columns=["osm_id", "lat", "lon", "category", "kind", "name", "brand"]),
-        trees=pd.DataFrame(tree_rows, columns=["osm_id", "lat", "lon"]),
-        source=source,
-    )
+            buildings.extend(_multipolygon_footprints(el, tags, ways, coords))
+    return pois, trees, buildings
+
+
+def _multipolygon_footprints(rel: dict, tags: dict, ways: dict[int, dict], coords: dict) -> list[dict]:
+    """A multipolygon building: each closed outer member way is a footprint."""
+    rows = []
+    for m in rel.get("members", []):
+        w = ways.get(m.get("ref")) if m.get("type") == "way" else None
+        if w is None or m.get("role") not in ("outer", ""):
+            continue
+        row = _footprint(rel["id"], _known_refs(w, coords), coords, {**(w.get("tags") or {}), **tags})
+        if row is not None:
+            rows.append(row)
+    return rows
 
 
 def _poi_row(osm_id: int, lat: float, lon: float, tags: dict, cat: str) -> dict:
@@ -252,15 +292,11 @@ def _poi_row(osm_id: int, lat: float, lon: float, tags: dict, cat: str) -> dict:
 
 def _load_pbf(path: Path) -> OSMExtract:
     """Read a ``.osm.pbf`` with pyrosm (the fast, well-kept PBF reader for Python)."""
-    import warnings
-
     try:
         import pyrosm
     except ImportError as e:  # pragma: no cover - pyrosm is a core dependency
         msg = "Reading .osm.pbf needs pyrosm; install the project with `make install`."
         raise InputFileError(msg) from e
-    import contextlib
-    import io
 
     try:
         # pyrosm prints its timing lines to stdout; keep the CLI output to our summary lines.
@@ -388,7 +424,6 @@ def parse_levels(value) -> float | None:
 def buildings_frame(ext: OSMExtract):
     """Return the buildings as a GeoDataFrame with resolved heights (see docs/ARTIFACTS.md)."""
     import geopandas as gpd
-    from shapely.geometry import Polygon
 
     rows = []
     for r in ext.buildings.itertuples(index=False):
@@ -438,7 +473,7 @@ def points_frame(df: pd.DataFrame):
 # --------------------------------------------------------------------------- the stage
 
 
-def resolve_source(cfg) -> Path:
+def resolve_source(cfg: RegionConfig) -> Path:
     """Return the local OSM file of a region, fetching it through Overpass if needed."""
     src = cfg.source
     if src.kind == "bundled":
@@ -448,8 +483,6 @@ def resolve_source(cfg) -> Path:
             return Path(pyrosm.get_data(src.dataset, update=False))
         except ValueError as e:
             msg = f"{cfg._where()} [source] dataset {src.dataset!r} is not a pyrosm dataset ({e})."
-            from core.errors import ConfigError
-
             raise ConfigError(msg) from e
     if src.kind == "file":
         p = Path(src.path).expanduser()
@@ -459,21 +492,14 @@ def resolve_source(cfg) -> Path:
             msg = f"{cfg._where()} [source] path {str(p)!r} does not exist; fix the path."
             raise InputFileError(msg)
         return p
-    from .overpass import run_osm_stage
-
     return Path(run_osm_stage(cfg))
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("--region", default="helsinki", help="region config name in data/regions (default: helsinki)")
-
-
-def run(args) -> int:
-    from .config import load_region
-
-    cfg = load_region(args.region)
+def record_source(cfg: RegionConfig) -> Path:
+    """Resolve the region's OSM file and record it in ``osm/source.json`` for the later stages; return it."""
     path = resolve_source(cfg)
-    out = cfg.out_dir / "osm" / "source.json"
-    write_json(out, {"region": cfg.name, "kind": cfg.source.kind, "path": str(path), "bytes": path.stat().st_size})
-    log.info("OSM source for %s: %s (%s, %s bytes)", cfg.name, path, cfg.source.kind, f"{path.stat().st_size:,}")
-    return 0
+    size = path.stat().st_size
+    write_json(RegionPaths(cfg.out_dir).osm_source,
+               {"region": cfg.name, "kind": cfg.source.kind, "path": str(path), "bytes": size})
+    log.info("OSM source for %s: %s (%s, %s bytes)", cfg.name, path, cfg.source.kind, f"{size:,}")
+    return path

@@ -28,17 +28,22 @@ import math
 import random
 import re
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import overpy
 import overpy.exception
 import requests
+from shapely.geometry import Polygon as ShapelyPolygon
+from shapely.geometry import box
 from tqdm import tqdm
 
 from core import io as _io
 from core.errors import ConfigError, EmptyRegionError, OverpassError
 from core.retry import retry_after_s as _retry_after_s
+
+from .artifacts import RegionPaths
 
 if TYPE_CHECKING:
     from .config import RegionConfig
@@ -187,9 +192,6 @@ def _edges(lo: float, hi: float, step: float) -> list[float]:
 
 
 def _tile_touches_polygon(tile: BBox, ring: Sequence[tuple[float, float]]) -> bool:
-    from shapely.geometry import Polygon as ShapelyPolygon
-    from shapely.geometry import box
-
     s, w, n, e = tile
     return ShapelyPolygon([(lon, lat) for lat, lon in ring]).intersects(box(w, s, e, n))
 
@@ -248,7 +250,8 @@ def _parse_body(body: bytes, *, where: str, tile_deg: float | None, timeout_s: i
         msgs = _html_messages(body.decode("utf-8", "replace"))
         text = "; ".join(msgs) or "(empty page)"
         if "runtime error" in text.lower():
-            msg = f"Overpass at {where} stopped the query: {text!r}. {_advice(text, tile_deg=tile_deg, timeout_s=timeout_s)}"
+            advice = _advice(text, tile_deg=tile_deg, timeout_s=timeout_s)
+            msg = f"Overpass at {where} stopped the query: {text!r}. {advice}"
             raise OverpassError(msg)
         raise _Malformed(f"an HTML page instead of JSON: {text[:300]!r}")
     try:
@@ -265,26 +268,31 @@ def _parse_body(body: bytes, *, where: str, tile_deg: float | None, timeout_s: i
     except overpy.exception.OverpassError as e:
         # OverpassRuntimeError ("runtime error: Query ran out of memory ...",
         # "... timed out ...") and unknown remarks: the elements are partial.
-        msg = f"Overpass at {where} stopped the query: {e.msg!r}. {_advice(e.msg, tile_deg=tile_deg, timeout_s=timeout_s)}"
+        advice = _advice(e.msg, tile_deg=tile_deg, timeout_s=timeout_s)
+        msg = f"Overpass at {where} stopped the query: {e.msg!r}. {advice}"
         raise OverpassError(msg) from e
     except (overpy.exception.OverPyException, TypeError, AttributeError, KeyError, ValueError) as e:
         raise _Malformed(f"elements overpy cannot read ({type(e).__name__}: {e})") from e
     return data
 
 
-def _request_tile(
-    session: requests.Session,
-    query: str,
-    *,
-    endpoint: str,
-    max_retries: int,
-    sleep: Callable[[float], Any],
-    http_timeout_s: float,
-    tile_deg: float | None,
-    timeout_s: int | None,
-    label: str,
-) -> tuple[bytes, dict]:
+@dataclass(frozen=True)
+class _Client:
+    """How to ask one Overpass server: the session, the retry policy, and the settings its advice names."""
+
+    session: requests.Session
+    endpoint: str
+    max_retries: int
+    sleep: Callable[[float], Any]
+    http_timeout_s: float
+    tile_deg: float | None
+    timeout_s: int | None
+
+
+def _request_tile(client: _Client, query: str, *, label: str) -> tuple[bytes, dict]:
     """POST one query, retrying what waiting can fix; return (raw body, parsed dict)."""
+    session, endpoint, http_timeout_s = client.session, client.endpoint, client.http_timeout_s
+    tile_deg, timeout_s, max_retries = client.tile_deg, client.timeout_s, client.max_retries
     where = repr(endpoint)
     attempts = max_retries + 1
     malformed = 0
@@ -345,7 +353,7 @@ def _request_tile(
         if retry_after is not None:
             wait = max(wait, retry_after)
         logger.info("Overpass %s for %s; retry %d/%d in %.0f s", last, label, attempt, max_retries, wait)
-        sleep(wait)
+        client.sleep(wait)
     msg = (
         f"Overpass at {where} still failed after {attempts} attempts for {label} (last: {last}). "
         f"The server is busy or unreachable: wait a few minutes and run again (finished tiles stay "
@@ -393,7 +401,7 @@ def _has_roads(elements: list[dict]) -> bool:
     return any(el.get("type") == "way" and "highway" in el.get("tags", {}) for el in elements)
 
 
-def fetch_overpass(
+def fetch_overpass(  # noqa: PLR0913  (public keyword-only API: each is a [source] setting or a test seam)
     bbox: BBox | None = None,
     *,
     polygon: Polygon | None = None,
@@ -434,6 +442,7 @@ def fetch_overpass(
     own_session = session is None
     session = session or requests.Session()
     http_timeout = float(http_timeout_s) if http_timeout_s is not None else float(timeout_s) + 30.0
+    client = _Client(session, endpoint, max_retries, sleep, http_timeout, tile_deg, timeout_s)
 
     by_key: dict[tuple[str, int], dict] = {}
     n_cached = 0
@@ -450,17 +459,7 @@ def fetch_overpass(
             if data is not None:
                 n_cached += 1
             else:
-                body, data = _request_tile(
-                    session,
-                    query,
-                    endpoint=endpoint,
-                    max_retries=max_retries,
-                    sleep=sleep,
-                    http_timeout_s=http_timeout,
-                    tile_deg=tile_deg,
-                    timeout_s=timeout_s,
-                    label=label,
-                )
+                body, data = _request_tile(client, query, label=label)
                 if path is not None:
                     _io.write_bytes(path, gzip.compress(body, mtime=0))
             meta = data.get("osm3s") or {}
@@ -511,14 +510,14 @@ def run_osm_stage(cfg: RegionConfig) -> Path:
     if src.kind != "overpass":
         msg = f"{cfg._where()}: run_osm_stage fetches from Overpass, but [source] kind is {src.kind!r}."
         raise ConfigError(msg)
-    osm_dir = cfg.out_dir / "osm"
-    out = osm_dir / "overpass.json.gz"
+    paths = RegionPaths(cfg.out_dir)
+    out = paths.overpass_json
     try:
         data = fetch_overpass(
             src.bbox,
             polygon=src.polygon,
             endpoint=src.endpoint,
-            cache_dir=osm_dir / "cache",
+            cache_dir=paths.overpass_cache,
             tile_deg=src.tile_deg,
             timeout_s=src.timeout_s,
         )

@@ -8,17 +8,18 @@ great-circle distance to the goal as the (admissible, consistent) heuristic.
 
 from __future__ import annotations
 
-import argparse
 import logging
+import math
+import warnings
 from collections import Counter
-from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from core.errors import ConfigError, GraphTooSmallError
+from core.errors import GraphTooSmallError
 from core.geo import EARTH_RADIUS_M, LocalProjection
-from core.io import write_jsonl
+from navigation.graph import Graph
+
 from .config import RoutesConfig
 from .graph import CityGraph
 
@@ -29,49 +30,33 @@ log = logging.getLogger(__name__)
 
 
 class Router:
-    """A* shortest paths on a city graph, compiled with numba.
+    """A* shortest paths on a city graph: the numba A* of :meth:`navigation.graph.Graph.route`.
 
-    The graph is held as CSR arrays; one query touches only the nodes A*
-    expands, so thousands of routes per second are possible on a city graph.
+    The graph is the shared CSR :class:`navigation.graph.Graph`; one query
+    touches only the nodes A* expands, so thousands of routes per second are
+    possible on a city graph.
     """
 
-    def __init__(self, graph: CityGraph):
-        from navigation._astar import astar  # numba compiles (and caches) on first use
+    def __init__(self, graph: CityGraph | Graph):
+        self.graph = graph if isinstance(graph, Graph) else graph.csr()
 
-        self._astar = astar
-        self.indptr, self.indices, self.weights = graph.csr()
-        self.weights = np.ascontiguousarray(self.weights, dtype=np.float64)
-        self.lat_r = np.radians(graph.nodes["lat"].to_numpy(dtype=np.float64))
-        self.lon_r = np.radians(graph.nodes["lon"].to_numpy(dtype=np.float64))
-        self.coslat = np.cos(self.lat_r)
-        n = len(self.lat_r)
-        self._g = np.zeros(n, dtype=np.float64)
-        self._parent = np.zeros(n, dtype=np.int64)
-        self._stamp = np.zeros(n, dtype=np.int64)
-        self._closed = np.zeros(n, dtype=np.int64)
-        self._tag = 0
+    @property
+    def lat_r(self) -> np.ndarray:
+        """Node latitudes in radians (for :func:`haversine_heuristic`)."""
+        return self.graph.lat_r
+
+    @property
+    def lon_r(self) -> np.ndarray:
+        """Node longitudes in radians (for :func:`haversine_heuristic`)."""
+        return self.graph.lon_r
 
     def route(self, src: int, dst: int) -> tuple[list[int], float] | None:
         """Return (nodes, length_m) of the shortest path, or None if unreachable."""
-        self._tag += 1
-        d = self._astar(
-            self.indptr, self.indices, self.weights, self.lat_r, self.lon_r, self.coslat,
-            int(src), int(dst), self._g, self._parent, self._stamp, self._closed, self._tag,
-        )
-        if d < 0:
-            return None
-        path = [int(dst)]
-        parent = self._parent
-        while path[-1] != src:
-            path.append(int(parent[path[-1]]))
-        path.reverse()
-        return path, float(d)
+        return self.graph.route(src, dst)
 
 
 def haversine_heuristic(lat_r: np.ndarray, lon_r: np.ndarray):
     """Return ``h(a, b)`` in metres for networkx-style A* (used by tests and the benchmark)."""
-    import math
-
     cos = np.cos(lat_r)
 
     def h(a, b):
@@ -88,8 +73,6 @@ def haversine_heuristic(lat_r: np.ndarray, lon_r: np.ndarray):
 
 def cluster_nodes(graph: CityGraph, k: int, seed: int) -> np.ndarray:
     """Return the K-means cluster label of every node (on local metric coordinates)."""
-    import warnings
-
     from sklearn.cluster import KMeans
 
     lat = graph.nodes["lat"].to_numpy()
@@ -108,19 +91,13 @@ def sample_routes(
     graph: CityGraph, n: int, *, settings: RoutesConfig = RoutesConfig(), region: str = "region", progress: bool = True
 ) -> tuple[list[dict], np.ndarray, dict]:
     """Sample ``n`` distinct routes; return (routes, cluster labels, rejection counts)."""
-    from tqdm import tqdm
-
     s = settings
     labels = cluster_nodes(graph, s.k_clusters, s.seed)
     members = [np.flatnonzero(labels == c) for c in range(s.k_clusters)]
-    router = Router(graph)
+    csr = graph.csr()
     lat = graph.nodes["lat"].to_numpy()
     lon = graph.nodes["lon"].to_numpy()
     is_inter = graph.nodes["is_intersection"].to_numpy()
-    edge_bearing = {
-        (int(a), int(b)): float(br)
-        for a, b, br in zip(graph.edges["u"].to_numpy(), graph.edges["v"].to_numpy(), graph.edges["bearing_deg"].to_numpy())
-    }
     ext = LocalProjection(lat.mean(), lon.mean()).to_xy(lat, lon)
     diag = float(np.hypot(np.ptp(ext[0]), np.ptp(ext[1])))
 
@@ -145,7 +122,7 @@ def sample_routes(
             reasons["duplicate"] += 1
             continue
         seen_pair.add((src, dst))
-        res = router.route(src, dst)
+        res = csr.route(src, dst)
         if res is None:
             reasons["unreachable"] += 1
             continue
@@ -169,7 +146,7 @@ def sample_routes(
             reasons["duplicate"] += 1
             continue
         seen_seq.add(key)
-        headings = [edge_bearing[(a, b)] for a, b in zip(path[:-1], path[1:])]
+        headings = csr.bearings[csr.edge_indices(path[:-1], path[1:])].tolist()  # the road each step takes
         headings.append(headings[-1])
         routes.append(
             {
@@ -201,59 +178,3 @@ def sample_routes(
             )
         raise GraphTooSmallError(msg)
     return routes, labels, dict(reasons)
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--graph", type=Path, help="graph folder (default: data/<region>/graph)")
-    parser.add_argument("--out", type=Path, help="routes JSONL (default: data/<region>/routes.jsonl)")
-    parser.add_argument("--region", help="region config for the route settings (default: helsinki when --graph is not given)")
-    parser.add_argument("--n", type=int, help="number of routes (default from the region config)")
-    parser.add_argument("--seed", type=int, help="random seed (default from the region config)")
-    parser.add_argument("--min-length-m", type=float, help="shortest route in metres")
-    parser.add_argument("--max-length-m", type=float, help="longest route in metres")
-    parser.add_argument("--min-intersections", type=int, help="intersections a route must pass")
-    parser.add_argument("--no-plot", action="store_true", help="skip routes.png")
-
-
-def run(args) -> int:
-    from .config import load_region
-
-    cfg = load_region(args.region) if args.region or args.graph is None else None
-    settings = cfg.routes if cfg else RoutesConfig()
-    over = {
-        "n": args.n, "seed": args.seed, "min_length_m": args.min_length_m,
-        "max_length_m": args.max_length_m, "min_intersections": args.min_intersections,
-    }
-    settings = replace(settings, **{k: v for k, v in over.items() if v is not None})
-    if settings.n < 1:
-        raise ConfigError(f"--n must be at least 1, got {settings.n!r}.")
-    if not 0 <= settings.min_length_m < settings.max_length_m:
-        msg = f"Need 0 <= --min-length-m < --max-length-m, got {settings.min_length_m!r} and {settings.max_length_m!r}."
-        raise ConfigError(msg)
-    graph_dir = args.graph or cfg.out_dir / "graph"
-    out = args.out or (cfg.out_dir / "routes.jsonl" if cfg else None)
-    if out is None:
-        raise ConfigError("Pass --out FILE.jsonl (or --region NAME) to say where the routes go.")
-    graph = CityGraph.read(graph_dir)
-    region = (cfg.name if cfg else None) or graph.stats.get("region") or Path(graph_dir).resolve().parent.name
-    routes, labels, reasons = sample_routes(graph, settings.n, settings=settings, region=region, progress=not args.quiet)
-    write_jsonl(out, routes)
-    if not args.no_plot:
-        from .graph import plot_graph
-
-        png = Path(out).with_suffix(".png")
-        plot_graph(
-            graph, png, clusters=labels, routes=routes[:12],
-            title=f"{region}: {len(routes):,} routes (first {min(12, len(routes))} drawn), "
-            f"{settings.k_clusters} K-means clusters",
-        )
-    lengths = np.array([r["length_m"] for r in routes])
-    log.info(
-        "Sampled %s routes from %s nodes (median %.0f m, %.0f-%.0f m; %s rejected) -> %s",
-        f"{len(routes):,}", f"{len(graph.nodes):,}", np.median(lengths), lengths.min(), lengths.max(),
-        f"{sum(reasons.values()):,}", out,
-    )
-    return 0

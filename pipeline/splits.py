@@ -1,4 +1,4 @@
-"""Train/val/test splits and the difficulty-level datasets (paper section 5).
+"""Train/val/test splits of a release: by route, and geographically unseen (paper section 5).
 
 * :func:`split_routes`: a seeded 70/10/20 split *by route* (all descriptions of a
   route land in the same split).
@@ -8,30 +8,28 @@
   of its nodes. A train route that shares even one node with a held-out route
   is left out (reported in ``excluded``), so :func:`check_disjoint` holds: no
   node of a held-out route is in train.
-* :func:`difficulty_subroutes`: from each 4-landmark route, four 1-landmark,
-  three 2-landmark and two 3-landmark sub-routes, each with its own segments,
-  instruction and ground truth. The mixed "All" set is the union of levels 1-4.
+
+The difficulty levels (a route cut into its k-landmark sub-routes) are not a
+split: they live in :mod:`navigation.levels`.
 """
 
 from __future__ import annotations
 
-import bisect
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.errors import ConfigError, Talk2NavError
 from navigation.release import SPLITS  # noqa: F401  (one definition, shared with the release reader)
 
 DEFAULT_FRACTIONS = (0.7, 0.1, 0.2)
-LEVELS = (1, 2, 3, 4)
 
 
 def _check_fractions(fractions) -> tuple[float, float, float]:
-    from core.errors import ConfigError
-
     f = tuple(float(x) for x in fractions)
     if len(f) != 3 or any(x < 0 for x in f) or abs(sum(f) - 1.0) > 1e-9:
-        msg = f"Split fractions must be three non-negative numbers summing to 1 (train, val, test), got {list(fractions)!r}."
+        msg = ("Split fractions must be three non-negative numbers summing to 1 (train, val, test), "
+               f"got {list(fractions)!r}.")
         raise ConfigError(msg)
     return f  # type: ignore[return-value]
 
@@ -69,13 +67,12 @@ class UnseenSplit:
     notes: list[str] = field(default_factory=list)
 
 
-def area_labels(node_xy: np.ndarray, *, by: str = "cluster", k: int = 8, cell_m: float = 500.0, seed: int = 0) -> np.ndarray:
+def area_labels(node_xy: np.ndarray, *, by: str = "cluster", k: int = 8, cell_m: float = 500.0,
+                seed: int = 0) -> np.ndarray:
     """Label every node with an area: a K-means cluster of its coordinates, or a grid cell.
 
     ``node_xy`` is (N, 2) metres (e.g. ``LocalProjection``).
     """
-    from core.errors import ConfigError
-
     xy = np.asarray(node_xy, dtype=float)
     if by == "grid":
         if not cell_m > 0:
@@ -186,93 +183,14 @@ def unseen_split(
 
 def check_disjoint(routes: list[dict], assign: dict[str, str]) -> None:
     """Raise when a node of a val or test route is also on a train route."""
-    from core.errors import Talk2NavError
-
     train_nodes: set[int] = set()
     for r in routes:
         if assign.get(r["route_id"]) == "train":
             train_nodes.update(int(x) for x in r["nodes"])
     bad = sorted(
-        r["route_id"] for r in routes if assign.get(r["route_id"]) in ("val", "test") and train_nodes.intersection(map(int, r["nodes"]))
+        r["route_id"] for r in routes
+        if assign.get(r["route_id"]) in ("val", "test") and train_nodes.intersection(map(int, r["nodes"]))
     )
     if bad:
         msg = f"The unseen split is not disjoint: held-out routes {bad[:5]!r} share nodes with train routes."
         raise Talk2NavError(msg)
-
-
-# --------------------------------------------------------------------------- difficulty levels
-
-
-def subroute_windows(n_segments: int = 4) -> list[tuple[int, int]]:
-    """Return every (level, first segment) window: 4 x 1, 3 x 2, 2 x 3, 1 x 4 for 4 segments."""
-    return [(k, j) for k in range(1, n_segments + 1) for j in range(1, n_segments - k + 2)]
-
-
-def slice_instruction(ins: dict, first: int, k: int) -> dict:
-    """Cut segments ``first .. first+k-1`` out of an assembled instruction.
-
-    Gives exactly what ``curate.assemble_instruction`` would build from those
-    segments alone (the parent joins non-empty segments with one space), by
-    slicing the text and shifting offsets instead of re-tokenising.
-    """
-    spans = [s for s in ins["spans"] if first <= s["index"] < first + k]
-    full = [s for s in spans if s["end"] > s["start"]]
-    a = full[0]["start"] if full else spans[0]["start"]
-    b = full[-1]["end"] if full else a
-    out_spans = [{**s, "index": s["index"] - first + 1, "start": min(max(s["start"] - a, 0), b - a),
-                  "end": min(max(s["end"] - a, 0), b - a)} for s in spans]
-    # Tokens are in text order and never straddle a segment boundary: cut by binary search.
-    starts = [x for x, _ in ins["token_spans"]]
-    lo, hi = bisect.bisect_left(starts, a), bisect.bisect_left(starts, b)
-    return {"text": ins["text"][a:b], "spans": out_spans, "tokens": ins["tokens"][lo:hi],
-            "token_spans": [[x - a, y - a] for x, y in ins["token_spans"][lo:hi]],
-            "token_classes": ins["token_classes"][lo:hi]}
-
-
-def difficulty_subroutes(record: dict, *, levels=(1, 2, 3)) -> list[dict]:
-    """Cut a release route record into its k-landmark sub-routes (paper section 5).
-
-    Each sub-route covers segments ``j .. j+k-1``: it starts at landmark ``j-1``
-    (the source for ``j = 1``) and ends at landmark ``j+k-1``. It keeps its own
-    nodes, panoramas, coordinates, headings, landmarks, segments T(X), the
-    instruction assembled from just those segments, memory images and action
-    targets (stop at its own end). Ids are ``<instruction_id>/L<k>-<j>``.
-    """
-    from navigation.env import STOP
-
-    segs = record["segments"]
-    bounds = record["sub_routes"]  # [[start_pos, end_pos]] per segment, inclusive
-    out = []
-    for k, j in subroute_windows(len(segs)):
-        if k not in levels:
-            continue
-        a = bounds[j - 1][0]
-        b = bounds[j + k - 2][1]
-        sl = slice(a, b + 1)
-        segments = [dict(s) for s in segs[j - 1 : j + k - 1]]
-        ins = slice_instruction(record["instruction"], j, k)
-        actions = list(record["actions"][a:b]) + [STOP]
-        out.append(
-            {
-                "id": f"{record['id']}/L{k}-{j}",
-                "parent_id": record["id"],
-                "route_id": record["route_id"],
-                "split": record["split"],
-                "level": k,
-                "first_segment": j,
-                "nodes": record["nodes"][sl],
-                "pano_ids": record["pano_ids"][sl],
-                "coordinates": record["coordinates"][sl],
-                "headings_deg": record["headings_deg"][sl],
-                "start_heading": record["headings_deg"][a],
-                "end_heading": record["headings_deg"][b],
-                "landmarks": [dict(lm, position=lm["position"] - a) for lm in record["landmarks"][j - 1 : j + k - 1]],
-                "sub_routes": [[s - a, e - a] for s, e in bounds[j - 1 : j + k - 1]],
-                "segments": segments,
-                "instruction": ins,
-                "memory": record["memory"][j - 1 : j + k - 1],
-                "actions": actions,
-                "provenance": record["provenance"],
-            }
-        )
-    return out

@@ -13,19 +13,22 @@ The modules, in the order data flows through them:
 - ``score``: score every indexed view, cached by image and model hash
   (``ranking.score.scores_for``) -> ``ranker/scores.parquet``.
 
-``model`` imports torch, so it is loaded on first use rather than here; the
-others import torch only inside their functions, keeping ``--help`` fast.
+Beside them: ``config`` holds every setting's dataclass and default, ``cli``
+the stages' command-line options (``ranking.cli.pairs``, ``.simulate``,
+``.train``), which load the stage only when it runs.
+
+``model``, ``train`` and ``score`` import torch, so every module here is loaded
+on first use (``ranking.pairs`` or ``from ranking import pairs``) rather than
+by ``import ranking``: ``python -m pipeline <stage> --help`` stays fast.
 """
 
 import importlib
 
-from . import pairs, score, simulate, train
-
-__all__ = ["model", "pairs", "score", "simulate", "train"]
+__all__ = ["config", "model", "pairs", "score", "simulate", "train"]
 
 
 def __getattr__(name):
-    if name == "model":
-        return importlib.import_module(".model", __name__)
+    if name in __all__:
+        return importlib.import_module(f".{name}", __name__)
     msg = f"module {__name__!r} has no attribute {name!r}"
     raise AttributeError(msg)

@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
 
-from core.errors import InputFileError
+from core.errors import ConfigError, InputFileError
+from core.io import read_jsonl
+from pipeline.artifacts import PANO_INDEX_COLUMNS, read_pano_index
 
 #: The unit a worker judges -> the index column holding its image path.
 UNIT_COLUMNS = {"front": "view_front", "panorama": "path"}
-INDEX_COLUMNS = ("pano_id", "node_id", "lat", "lon", "path", "view_front", "sha256")
+#: Columns the ranking stages need of a panorama index (docs/ARTIFACTS.md, panos/).
+INDEX_COLUMNS = PANO_INDEX_COLUMNS
 
 
 def region_of(panos_dir: str | Path) -> str:
@@ -23,9 +26,8 @@ def region_of(panos_dir: str | Path) -> str:
 
 
 def check_unit(unit: str) -> str:
+    """Return ``unit`` when it is a judged unit (``front`` or ``panorama``); raise naming the choices."""
     if unit not in UNIT_COLUMNS:
-        from core.errors import ConfigError
-
         msg = f"unit must be one of {sorted(UNIT_COLUMNS)}, got {unit!r}."
         raise ConfigError(msg)
     return unit
@@ -40,15 +42,7 @@ def load_index(panos_dir: str | Path, *, unit: str = "front", region: str | None
         msg = (f"No panorama index at {str(path)!r}; build the panoramas first with "
                f"`python -m pipeline panos ... --out {str(panos_dir)}`.")
         raise InputFileError(msg)
-    try:
-        df = pd.read_parquet(path)
-    except Exception as e:
-        msg = f"{str(path)!r} is not a readable Parquet file ({type(e).__name__}: {e}); rebuild the panoramas."
-        raise InputFileError(msg) from e
-    missing = [c for c in INDEX_COLUMNS if c not in df.columns]
-    if missing:
-        msg = f"{str(path)!r} lacks the columns {missing!r} (see docs/ARTIFACTS.md, panos/); rebuild the panoramas."
-        raise InputFileError(msg)
+    df = read_pano_index(panos_dir, INDEX_COLUMNS)  # unreadable or incomplete: one error naming `make panos`
     dup = df["pano_id"][df["pano_id"].duplicated()]
     if len(dup):
         msg = f"{str(path)!r} repeats pano_id values, e.g. {sorted(set(dup))[:3]!r}; pano_id must be unique per row."
@@ -63,21 +57,12 @@ def load_index(panos_dir: str | Path, *, unit: str = "front", region: str | None
 
 def load_sequences(panos_dir: str | Path) -> list[dict]:
     """Read ``sequences.jsonl`` (route node order), or return [] when the folder has none."""
-    from core.io import read_jsonl
-
     path = Path(panos_dir) / "sequences.jsonl"
     return read_jsonl(path) if path.is_file() else []
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def check_files_exist(paths: list[str], *, what: str) -> None:
+    """Raise naming a few of ``paths`` that are not files (``what`` says what they are)."""
     missing = [p for p in paths if not Path(p).is_file()]
     if missing:
         msg = (f"{len(missing):,} {what} are missing on disk, e.g. {missing[:3]!r}; "
@@ -113,7 +98,6 @@ def quiet() -> bool:
 def load_image_cache(paths: list[str], size: int, *, desc: str = "loading images"):
     """Decode and resize every image once into one uint8 tensor ``(N, 3, size, size)``."""
     import torch
-    from tqdm import tqdm
 
     check_files_exist(paths, what="images")
     out = torch.empty((len(paths), 3, size, size), dtype=torch.uint8)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-VIEWS = ("left", "front", "right", "rear")
+from pipeline.artifacts import PANO_VIEWS as VIEWS
 
 # Saturated sign colours, as the renderer draws named POI signs (HSV S ~ 1).
 _SIGN_COLOURS = [(220, 30, 30), (30, 160, 40), (20, 60, 220), (240, 200, 0), (230, 90, 0), (190, 20, 170)]

@@ -19,13 +19,21 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-import torch.nn as nn
+# This module is the torch model itself; nothing imports it to start up (``ranking``
+# loads it on first use, ``ranking.cli`` never), so ``--help`` stays fast.
+import torch  # noqa: TID253 (the model's classes subclass torch.nn.Module)
+import torch.nn as nn  # noqa: TID253 (as above)
+
+from core.errors import ConfigError
+from core.io import atomic_path
 
 from ._errors import BackboneUnavailableError, CheckpointError
+from .config import RankerConfig
+
+__all__ = ["CHECKPOINT_FORMAT", "RankerConfig", "ResNetBackbone", "SiameseRanker", "SmallCNN", "build_model",
+           "huber_rank_loss", "load_checkpoint", "model_hash", "pick_device", "save_checkpoint"]
 
 #: Bumped when the checkpoint layout changes incompatibly.
 CHECKPOINT_FORMAT = 1
@@ -35,50 +43,14 @@ _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-@dataclass(frozen=True)
-class RankerConfig:
-    """The model's shape. Stored in every checkpoint; a mismatch refuses to load."""
-
-    backbone: str = "small"  # small | resnet101
-    input_size: int = 128  # images are resized to input_size x input_size
-    channels: tuple[int, ...] = (32, 64, 128, 256, 128)
-    kernel: int = 5
-    pool_kernel: int = 3
-    pool_stride: int = 2
-    resnet_weights: str = ""  # for backbone = resnet101: a torchvision state-dict file
-    huber_delta: float = 1.5  # Gygli et al. 2016
-    margin: float = 1.0  # the 1 in u = max(0, 1 - s+ + s-)
-
-    def __post_init__(self):
-        problems = []
-        if self.backbone not in {"small", "resnet101"}:
-            problems.append(f"backbone must be 'small' or 'resnet101', got {self.backbone!r}")
-        if self.input_size < 16:
-            problems.append(f"input_size must be at least 16, got {self.input_size!r}")
-        if not self.channels or any(int(c) < 1 for c in self.channels):
-            problems.append(f"channels must be positive filter counts, got {self.channels!r}")
-        if self.kernel < 1 or self.kernel % 2 == 0:
-            problems.append(f"kernel must be a positive odd number, got {self.kernel!r}")
-        if self.huber_delta <= 0:
-            problems.append(f"huber_delta must be positive, got {self.huber_delta!r}")
-        if problems:
-            from core.errors import ConfigError
-
-            msg = "ranker config: " + "; ".join(problems) + "."
-            raise ConfigError(msg)
-        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "RankerConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            msg = f"the checkpoint's config has settings this version does not know: {unknown!r}."
-            raise CheckpointError(msg)
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+def pick_device(name: str) -> torch.device:
+    """Return the torch device for ``auto`` (a CUDA GPU when there is one), ``cpu`` or ``cuda``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        msg = "--device cuda was asked for but torch sees no CUDA GPU; use --device auto or cpu."
+        raise ConfigError(msg)
+    return torch.device(name)
 
 
 def huber_rank_loss(s_pos: torch.Tensor, s_neg: torch.Tensor, delta: float = 1.5, *,
@@ -211,6 +183,7 @@ class SiameseRanker(nn.Module):
 
 
 def build_model(cfg: RankerConfig) -> SiameseRanker:
+    """Return a freshly initialised ranker of shape ``cfg``, in channels-last memory format."""
     model = SiameseRanker(cfg)
     return model.to(memory_format=torch.channels_last)
 
@@ -227,8 +200,6 @@ def model_hash(model: nn.Module, cfg: RankerConfig) -> str:
 def save_checkpoint(path: str | Path, model: SiameseRanker, *, data_hash: str, metrics: dict,
                     train_config: dict) -> str:
     """Write model.pt atomically: state dict, config, data hash, metrics. Return the model hash."""
-    from core.io import atomic_path
-
     cfg = model.config
     mhash = model_hash(model, cfg)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}

@@ -30,41 +30,31 @@ your own with ``--gold FILE`` (JSONL of ``image_a``, ``image_b``, ``gold``;
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
-from dataclasses import dataclass
-from dataclasses import replace as dataclasses_replace
 from pathlib import Path
 
 import numpy as np
 
 from core.errors import InputFileError
+from core.geo import angle_diff_deg, bearing_deg, haversine_m
+from core.io import read_jsonl, write_jsonl
+from pipeline.artifacts import RegionPaths
+from pipeline.config import REGIONS_DIR, dataclass_from_section, load_region
 
+from ._data import check_unit, load_index, load_sequences, region_of
 from ._errors import TooFewImagesError
+from .config import CRITERIA, PairsConfig
+
+__all__ = ["CRITERIA", "EXACT_MAX_IMAGES", "PairsConfig", "config_for", "osm_gold_pairs", "pair_id_for",
+           "pois_in_view", "read_gold_file", "run", "sample_pairs"]
 
 log = logging.getLogger(__name__)
-
-#: The paper's three criteria, shown to the worker with every pair.
-CRITERIA = ("describability", "memorability", "recognizability")
 
 #: Up to this many images a region's admissible pairs are enumerated exactly,
 #: which also makes "too few pairs" exact; above it, rejection sampling.
 EXACT_MAX_IMAGES = 3000
-
-
-@dataclass(frozen=True)
-class PairsConfig:
-    """The ``[pairs]`` section of a region config; command-line flags override it."""
-
-    n: int = 400
-    seed: int = 0
-    unit: str = "front"  # front | panorama
-    min_distance_m: float = 30.0
-    min_route_gap: int = 3  # positions along a route
-    criteria: tuple[str, ...] = CRITERIA
-    gold_n: int = 8  # OSM-contrast gold pairs for the qualification test (0: none)
-    gold_near_m: float = 25.0  # a "rich" view sees a named POI this close...
-    gold_far_m: float = 60.0  # ...a "plain" view sees no POI this close
 
 
 def _near_route_keys(node_ids: np.ndarray, sequences: list[dict], gap: int) -> np.ndarray:
@@ -84,8 +74,6 @@ def _near_route_keys(node_ids: np.ndarray, sequences: list[dict], gap: int) -> n
 
 def _admissible(i, j, node, lat, lon, near_keys, cfg: PairsConfig) -> tuple[np.ndarray, dict]:
     """Return a mask of admissible pairs (i, j) and counts of each rejection reason."""
-    from core.geo import haversine_m
-
     k = int(node.max()) + 1
     ni, nj = node[i], node[j]
     same = ni == nj
@@ -143,8 +131,6 @@ def _sample_region(index, sequences, n_pairs: int, cfg: PairsConfig, rng: np.ran
 
 def pois_in_view(index, pois_lat, pois_lon, *, radius_m: float, fov_deg: float, chunk: int = 512) -> np.ndarray:
     """Count the POIs within ``radius_m`` of each image and inside its field of view (``heading_deg`` +- fov/2)."""
-    from core.geo import angle_diff_deg, bearing_deg, haversine_m
-
     lat = index["lat"].to_numpy(float)
     lon = index["lon"].to_numpy(float)
     heading = index["heading_deg"].to_numpy(float)
@@ -160,10 +146,10 @@ def pois_in_view(index, pois_lat, pois_lon, *, radius_m: float, fov_deg: float, 
     return out
 
 
-def _read_pois(graph_dir: Path):
+def _read_pois(path: Path):
+    """Return (is named, lat, lon) arrays of the region's POIs (``graph/pois.parquet``), or None without one."""
     import geopandas as gpd
 
-    path = graph_dir / "pois.parquet"
     if not path.is_file():
         return None
     pois = gpd.read_parquet(path)
@@ -199,8 +185,6 @@ def osm_gold_pairs(index, sequences, pois, cfg: PairsConfig, rng: np.random.Gene
 
 def read_gold_file(path: str | Path, index_by_id: dict[str, dict]) -> list[dict]:
     """Read requester gold labels (JSONL ``image_a``, ``image_b``, ``gold`` a|b|tie); check every line, report once."""
-    from core.io import read_jsonl
-
     rows = read_jsonl(path)
     problems, out = [], []
     for k, r in enumerate(rows, 1):
@@ -240,11 +224,8 @@ def pair_id_for(region: str, unit: str, a: str, b: str) -> str:
     return "pr-" + hashlib.sha1(f"{region}\x1f{unit}\x1f{lo}\x1f{hi}".encode()).hexdigest()[:16]
 
 
-def sample_pairs(panos_dirs: list[str | Path], *, regions: list[str] | None = None,
-                 cfg: PairsConfig = PairsConfig(), gold_file: str | Path | None = None) -> tuple[list[dict], dict]:
-    """Return the task records for ``cfg.n`` pairs drawn from ``panos_dirs`` plus the gold pairs, and a summary."""
-    from ._data import check_unit, load_index, load_sequences, region_of
-
+def _check_request(panos_dirs: list, regions: list[str] | None, cfg: PairsConfig) -> list[str]:
+    """Check the pair count, unit and region names; return one region name per panos folder."""
     check_unit(cfg.unit)
     if cfg.n < 1:
         msg = f"--n must be at least 1, got {cfg.n!r}."
@@ -256,25 +237,34 @@ def sample_pairs(panos_dirs: list[str | Path], *, regions: list[str] | None = No
     if len(set(regions)) != len(regions):
         msg = f"Region names must differ, got {regions!r}; name them with --region."
         raise TooFewImagesError(msg)
-    indexes = [load_index(p, unit=cfg.unit, region=r) for p, r in zip(panos_dirs, regions)]
-    sizes = [len(ix) for ix in indexes]
+    return regions
+
+
+def _check_enough_images(sizes: list[int], regions: list[str], n: int) -> None:
+    """Raise when all regions together make fewer than ``n`` within-region pairs."""
     total_possible = sum(s * (s - 1) // 2 for s in sizes)
-    if total_possible < cfg.n:
-        msg = (f"{sum(sizes):,} images in {len(sizes)} region(s) ({', '.join(f'{r}: {s:,}' for r, s in zip(regions, sizes))}) "
-               f"make at most {total_possible:,} pairs, fewer than the {cfg.n:,} asked; lower --n or add images.")
+    if total_possible < n:
+        per_region = ", ".join(f"{r}: {s:,}" for r, s in zip(regions, sizes))
+        msg = (f"{sum(sizes):,} images in {len(sizes)} region(s) ({per_region}) "
+               f"make at most {total_possible:,} pairs, fewer than the {n:,} asked; lower --n or add images.")
         raise TooFewImagesError(msg)
-    rng = np.random.default_rng(cfg.seed)
-    records, admissible, gold, task_keys = [], {}, [], {}
 
-    def record(region, ix, x, y, gold_answer=None, gold_source=None):
-        ids, rel = ix["pano_id"].to_numpy(), ix["image_rel"].to_numpy()
-        rec = {"pair_id": pair_id_for(region, cfg.unit, ids[x], ids[y]),
-               "image_a": str(ids[x]), "image_b": str(ids[y]), "path_a": str(rel[x]), "path_b": str(rel[y]),
-               "region": region, "unit": cfg.unit, "criteria": list(cfg.criteria), "left": None, "gold": gold_answer}
-        if gold_source:
-            rec["gold_source"] = gold_source
-        return rec
 
+def _record(region: str, ix, x: int, y: int, cfg: PairsConfig, gold_answer=None, gold_source=None) -> dict:
+    """Return the task record of rows ``x`` (image a) and ``y`` (image b) of ``region``'s index ``ix``."""
+    ids, rel = ix["pano_id"].to_numpy(), ix["image_rel"].to_numpy()
+    rec = {"pair_id": pair_id_for(region, cfg.unit, ids[x], ids[y]),
+           "image_a": str(ids[x]), "image_b": str(ids[y]), "path_a": str(rel[x]), "path_b": str(rel[y]),
+           "region": region, "unit": cfg.unit, "criteria": list(cfg.criteria), "left": None, "gold": gold_answer}
+    if gold_source:
+        rec["gold_source"] = gold_source
+    return rec
+
+
+def _task_records(indexes, panos_dirs, regions, cfg: PairsConfig, rng) -> tuple[list[dict], dict, dict]:
+    """Return the shuffled task records, the admissible pair count per region and each region's task pairs."""
+    records, admissible, task_keys = [], {}, {}
+    sizes = [len(ix) for ix in indexes]
     for ix, seqs_dir, region, n_r in zip(indexes, panos_dirs, regions, _allocate(cfg.n, sizes)):
         if n_r == 0:
             continue
@@ -283,30 +273,57 @@ def sample_pairs(panos_dirs: list[str | Path], *, regions: list[str] | None = No
         task_keys[region] = {(min(x, y), max(x, y)) for x, y in zip(i.tolist(), j.tolist())}
         swap = rng.random(len(i)) < 0.5
         ia, ib = np.where(swap, j, i), np.where(swap, i, j)
-        records += [record(region, ix, x, y) for x, y in zip(ia.tolist(), ib.tolist())]
+        records += [_record(region, ix, x, y, cfg) for x, y in zip(ia.tolist(), ib.tolist())]
     order = rng.permutation(len(records))
-    records = [records[k] for k in order]
+    return [records[k] for k in order], admissible, task_keys
 
+
+def _requester_gold(gold_file, indexes, regions, cfg: PairsConfig) -> list[dict]:
+    """Return the gold records of a requester's gold file (``--gold``)."""
+    by_id = {}
+    for ix, region in zip(indexes, regions):
+        by_id.update({pid: (region, ix, k) for k, pid in enumerate(ix["pano_id"].tolist())})
+    gold = []
+    for g in read_gold_file(gold_file, by_id):
+        (region, ix, x), (_, _, y) = by_id[g["image_a"]], by_id[g["image_b"]]
+        gold.append(_record(region, ix, x, y, cfg, g["gold"], "requester"))
+    return gold
+
+
+def _osm_gold(indexes, panos_dirs, regions, cfg: PairsConfig, rng, task_keys: dict) -> list[dict]:
+    """Return the OSM-contrast gold records: ``cfg.gold_n`` split over the regions, from those with POIs."""
+    gold = []
+    fov = 360.0 if cfg.unit == "panorama" else None
+    sizes = [len(ix) for ix in indexes]
+    for ix, seqs_dir, region, n_g in zip(indexes, panos_dirs, regions, _allocate(cfg.gold_n, sizes)):
+        pois = _read_pois(RegionPaths(Path(seqs_dir).parent).pois) if n_g else None
+        if pois is None:
+            continue
+        fov_r = fov if fov is not None else float(ix["view_fov_deg"].iloc[0]) if "view_fov_deg" in ix else 90.0
+        pairs = osm_gold_pairs(ix, load_sequences(seqs_dir), pois, dataclasses.replace(cfg, gold_n=n_g), rng,
+                               exclude=task_keys.get(region, set()), fov_deg=fov_r)
+        for rich, plain in pairs:
+            # The answer is whichever side the rich image lands on (a coin flip, like tasks).
+            gold.append(_record(region, ix, rich, plain, cfg, "a", "osm") if rng.random() < 0.5
+                        else _record(region, ix, plain, rich, cfg, "b", "osm"))
+    return gold
+
+
+def sample_pairs(panos_dirs: list[str | Path], *, regions: list[str] | None = None,
+                 cfg: PairsConfig = PairsConfig(), gold_file: str | Path | None = None) -> tuple[list[dict], dict]:
+    """Return the task records for ``cfg.n`` pairs drawn from ``panos_dirs`` plus the gold pairs, and a summary."""
+    regions = _check_request(panos_dirs, regions, cfg)
+    indexes = [load_index(p, unit=cfg.unit, region=r) for p, r in zip(panos_dirs, regions)]
+    sizes = [len(ix) for ix in indexes]
+    _check_enough_images(sizes, regions, cfg.n)
+    rng = np.random.default_rng(cfg.seed)
+    records, admissible, task_keys = _task_records(indexes, panos_dirs, regions, cfg, rng)
     if gold_file is not None:
-        by_id = {}
-        for ix, region in zip(indexes, regions):
-            by_id.update({pid: (region, ix, k) for k, pid in enumerate(ix["pano_id"].tolist())})
-        for g in read_gold_file(gold_file, by_id):
-            (region, ix, x), (_, _, y) = by_id[g["image_a"]], by_id[g["image_b"]]
-            gold.append(record(region, ix, x, y, g["gold"], "requester"))
+        gold = _requester_gold(gold_file, indexes, regions, cfg)
     elif cfg.gold_n > 0:
-        fov = 360.0 if cfg.unit == "panorama" else None
-        for ix, seqs_dir, region, n_g in zip(indexes, panos_dirs, regions, _allocate(cfg.gold_n, sizes)):
-            pois = _read_pois(Path(seqs_dir).parent / "graph") if n_g else None
-            if pois is None:
-                continue
-            fov_r = fov if fov is not None else float(ix["view_fov_deg"].iloc[0]) if "view_fov_deg" in ix else 90.0
-            pairs = osm_gold_pairs(ix, load_sequences(seqs_dir), pois, dataclasses_replace(cfg, gold_n=n_g), rng,
-                                   exclude=task_keys.get(region, set()), fov_deg=fov_r)
-            for rich, plain in pairs:
-                # The answer is whichever side the rich image lands on (a coin flip, like tasks).
-                gold.append(record(region, ix, rich, plain, "a", "osm") if rng.random() < 0.5
-                            else record(region, ix, plain, rich, "b", "osm"))
+        gold = _osm_gold(indexes, panos_dirs, regions, cfg, rng, task_keys)
+    else:
+        gold = []
     records += gold
     for k, rec in enumerate(records):
         rec["left"] = "a" if k % 2 == 0 else "b"
@@ -315,28 +332,8 @@ def sample_pairs(panos_dirs: list[str | Path], *, regions: list[str] | None = No
     return records, summary
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("--panos", action="append", metavar="DIR",
-                        help="a region's panos folder (repeat for several regions; default data/<region>/panos)")
-    parser.add_argument("--region", action="append", metavar="NAME",
-                        help="region name per --panos (default: the folder above panos/); its config's [pairs] sets defaults")
-    parser.add_argument("--out", metavar="FILE", help="task table to write (default data/<region>/pairs/tasks.jsonl)")
-    parser.add_argument("--n", type=int, help=f"number of pairs (default {PairsConfig.n}, or the config's)")
-    parser.add_argument("--seed", type=int, help="random seed (default 0, or the config's)")
-    parser.add_argument("--unit", choices=["front", "panorama"], help="what a worker judges (default front view)")
-    parser.add_argument("--min-distance-m", type=float, help="near-duplicate distance (default 30 m)")
-    parser.add_argument("--min-route-gap", type=int, help="near-duplicate route positions (default 3)")
-    parser.add_argument("--gold", metavar="FILE",
-                        help="requester gold labels (JSONL: image_a, image_b, gold a|b|tie) instead of OSM-contrast gold")
-    parser.add_argument("--gold-n", type=int, help=f"OSM-contrast gold pairs to propose (default {PairsConfig.gold_n}; 0: none)")
-
-
 def config_for(regions: list[str] | None, section: str, cls, overrides: dict):
     """Build ``cls`` from the first region's config section (if it exists), then apply CLI overrides."""
-    import dataclasses
-
-    from pipeline.config import REGIONS_DIR, dataclass_from_section, load_region
-
     raw, where = {}, "defaults"
     if regions and (REGIONS_DIR / f"{regions[0]}.toml").is_file():
         cfg = load_region(regions[0])
@@ -348,21 +345,17 @@ def config_for(regions: list[str] | None, section: str, cls, overrides: dict):
 
 
 def run(args) -> int:
-    from core.io import write_jsonl
-    from pipeline.config import DATA_DIR
-
-    from ._data import region_of
-
+    """Run the ``pairs`` stage for parsed arguments (``ranking.cli.pairs`` defines them); write the task table."""
     if not args.panos and not args.region:
         msg = "Give --panos DIR (a panos folder) or --region NAME."
         raise TooFewImagesError(msg)
-    panos = args.panos or [str(DATA_DIR / r / "panos") for r in args.region]
+    panos = args.panos or [str(RegionPaths.of(r).panos_dir) for r in args.region]
     regions = args.region or [region_of(p) for p in panos]
     cfg = config_for(regions, "pairs", PairsConfig, {
         "n": args.n, "seed": args.seed, "unit": args.unit,
         "min_distance_m": args.min_distance_m, "min_route_gap": args.min_route_gap, "gold_n": args.gold_n,
     })
-    out = Path(args.out) if args.out else DATA_DIR / regions[0] / "pairs" / "tasks.jsonl"
+    out = Path(args.out) if args.out else RegionPaths.of(regions[0]).pair_tasks
     records, summary = sample_pairs(panos, regions=regions, cfg=cfg, gold_file=args.gold)
     write_jsonl(out, records)
     adm = sum(v for v in summary["admissible_pairs"].values() if v is not None)

@@ -12,6 +12,12 @@ import logging
 from pathlib import Path
 
 import pandas as pd
+from tqdm import tqdm
+
+from core.io import sha256_file, write_parquet
+
+from ._data import check_files_exist, load_image_cache, load_index, quiet
+from .model import load_checkpoint, pick_device
 
 log = logging.getLogger(__name__)
 
@@ -19,6 +25,7 @@ CACHE_NAME = "score_cache.parquet"
 
 
 def _read_cache(path: Path) -> pd.DataFrame:
+    """Return the score cache (``image_sha256``, ``model_hash``, ``score``); empty when missing or unreadable."""
     cols = ["image_sha256", "model_hash", "score"]
     if not path.is_file():
         return pd.DataFrame({c: pd.Series(dtype="float64" if c == "score" else "str") for c in cols})
@@ -35,9 +42,6 @@ def _read_cache(path: Path) -> pd.DataFrame:
 def score_images(model, images, *, batch_size: int = 64, device=None, progress: bool | None = None):
     """Return the model's scores of a uint8 ``(N, 3, S, S)`` tensor as a float64 numpy array."""
     import torch
-    from tqdm import tqdm
-
-    from ._data import quiet
 
     device = device or next(model.parameters()).device
     progress = not quiet() if progress is None else progress
@@ -58,12 +62,6 @@ def scores_for(panos_dir: str | Path, ranker_dir: str | Path, *, unit: str | Non
     ``unit`` defaults to what the ranker was trained on (the front view unless told).
     ``expect`` (a RankerConfig) refuses a checkpoint trained with another config.
     """
-    from core.io import write_parquet
-
-    from ._data import load_image_cache, load_index, sha256_file
-    from .model import load_checkpoint
-    from .train import pick_device
-
     ranker_dir = Path(ranker_dir)
     dev = pick_device(device)
     model, payload = load_checkpoint(ranker_dir / "model.pt", expect=expect, device=dev)
@@ -73,8 +71,6 @@ def scores_for(panos_dir: str | Path, ranker_dir: str | Path, *, unit: str | Non
     if unit == "panorama":
         shas = index["sha256"].astype(str).tolist()  # the index hashes the panorama file itself
     else:
-        from ._data import check_files_exist
-
         check_files_exist(index["image_path"].tolist(), what=f"{unit} views")
         shas = [sha256_file(p) for p in index["image_path"]]
     cache_path = ranker_dir / CACHE_NAME

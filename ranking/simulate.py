@@ -32,12 +32,19 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
+from tqdm import tqdm
 
 from core.errors import ConfigError, InputFileError
+from core.io import read_jsonl, write_jsonl
+
+from ._data import check_files_exist, quiet, read_image_rgb, region_of
+from .config import CrowdConfig
+
+__all__ = ["CrowdConfig", "EPOCH", "run", "salience", "salience_of_files", "salience_parts", "simulate_judgements"]
 
 log = logging.getLogger(__name__)
 
@@ -54,33 +61,6 @@ SIGN_MIN_PIXELS = 3
 EPOCH = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 
 
-@dataclass(frozen=True)
-class CrowdConfig:
-    """How the simulated crowd answers; the ``[simulate]`` section of a region config."""
-
-    noise: float = 0.1  # probability of a flipped answer
-    tie_margin: float = 0.002  # salience difference below which a tie is possible
-    tie_rate: float = 0.3  # probability of "tie" for a near-equal pair
-    workers: int = 5
-    per_pair: int = 1  # judgements per pair, from distinct workers
-    median_time_s: float = 5.0
-    seed: int = 0
-
-    def __post_init__(self):
-        problems = []
-        if not 0 <= self.noise <= 1:
-            problems.append(f"noise must be in [0, 1], got {self.noise!r}")
-        if not 0 <= self.tie_rate <= 1:
-            problems.append(f"tie_rate must be in [0, 1], got {self.tie_rate!r}")
-        if self.workers < 1:
-            problems.append(f"workers must be at least 1, got {self.workers!r}")
-        if not 1 <= self.per_pair <= self.workers:
-            problems.append(f"per_pair must be between 1 and workers ({self.workers}), got {self.per_pair!r}")
-        if problems:
-            msg = "simulated crowd: " + "; ".join(problems) + "."
-            raise ConfigError(msg)
-
-
 def salience_parts(rgb: np.ndarray) -> tuple[float, float]:
     """Return ``(sign_area, contrast)`` of an ``(H, W, 3)`` uint8 image (see the module docstring)."""
     from PIL import Image
@@ -92,8 +72,6 @@ def salience_parts(rgb: np.ndarray) -> tuple[float, float]:
 
 def _sign_area(mask: np.ndarray) -> float:
     """Return the share of the image in sign-like patches of ``mask`` (wide, not large)."""
-    from scipy import ndimage
-
     if not mask.any():
         return 0.0
     labels, n = ndimage.label(mask)  # 4-connected patches
@@ -113,21 +91,15 @@ def salience(rgb: np.ndarray) -> float:
 
 
 def salience_of_files(paths: list[str]) -> dict[str, float]:
-    from tqdm import tqdm
-
-    from ._data import check_files_exist, quiet, read_image_rgb
-
+    """Return ``{path: salience}`` of each distinct image file in ``paths``."""
     uniq = sorted(set(paths))
     check_files_exist(uniq, what="served images")
-    return {p: salience(read_image_rgb(p)) for p in tqdm(uniq, desc="salience", unit="img", leave=False, disable=quiet())}
+    bar = tqdm(uniq, desc="salience", unit="img", leave=False, disable=quiet())
+    return {p: salience(read_image_rgb(p)) for p in bar}
 
 
-def simulate_judgements(tasks: list[dict], panos_dirs: dict[str, Path], cfg: CrowdConfig) -> list[dict]:
-    """Answer every task ``cfg.per_pair`` times; ``panos_dirs`` maps a task's region to its panos folder.
-
-    Gold pairs (``gold`` set) are qualification questions, never tasks, so they are skipped.
-    """
-    tasks = [t for t in tasks if not t.get("gold")]
+def _check_tasks(tasks: list[dict], panos_dirs: dict[str, Path]) -> None:
+    """Raise naming (up to five) tasks that lack a field or whose region has no panos folder."""
     problems = []
     for k, t in enumerate(tasks):
         miss = [f for f in ("pair_id", "image_a", "image_b", "path_a", "path_b") if f not in t]
@@ -142,6 +114,30 @@ def simulate_judgements(tasks: list[dict], panos_dirs: dict[str, Path], cfg: Cro
     if problems:
         msg = "The tasks file is not a pairs task table: " + "; ".join(problems) + "."
         raise InputFileError(msg)
+
+
+def _answer(sa: float, sb: float, cfg: CrowdConfig, rng: np.random.Generator) -> str:
+    """Return one simulated worker's answer to images of salience ``sa`` and ``sb``: a, b or tie."""
+    if abs(sa - sb) < cfg.tie_margin and rng.random() < cfg.tie_rate:
+        return "tie"
+    winner = "a" if sa >= sb else "b"
+    if rng.random() < cfg.noise:
+        winner = "b" if winner == "a" else "a"
+    return winner
+
+
+def _timestamp(seconds: float) -> str:
+    """Return the ISO 8601 UTC time ``seconds`` after :data:`EPOCH`, to the millisecond, with a ``Z``."""
+    return (EPOCH + dt.timedelta(seconds=seconds)).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def simulate_judgements(tasks: list[dict], panos_dirs: dict[str, Path], cfg: CrowdConfig) -> list[dict]:
+    """Answer every task ``cfg.per_pair`` times; ``panos_dirs`` maps a task's region to its panos folder.
+
+    Gold pairs (``gold`` set) are qualification questions, never tasks, so they are skipped.
+    """
+    tasks = [t for t in tasks if not t.get("gold")]
+    _check_tasks(tasks, panos_dirs)
     only = next(iter(panos_dirs.values())) if len(panos_dirs) == 1 else None
 
     def where(t, side):
@@ -157,44 +153,22 @@ def simulate_judgements(tasks: list[dict], panos_dirs: dict[str, Path], cfg: Cro
         sa, sb = sal[where(t, "a")], sal[where(t, "b")]
         for w in rng.choice(len(workers), size=cfg.per_pair, replace=False).tolist():
             wid = workers[w]
-            if abs(sa - sb) < cfg.tie_margin and rng.random() < cfg.tie_rate:
-                winner = "tie"
-            else:
-                winner = "a" if sa >= sb else "b"
-                if rng.random() < cfg.noise:
-                    winner = "b" if winner == "a" else "a"
+            winner = _answer(sa, sb, cfg, rng)
             time_s = float(np.clip(cfg.median_time_s * np.exp(0.35 * rng.standard_normal()), 1.0, 30.0))
             clock[wid] += time_s
             out.append({
                 "pair_id": t["pair_id"], "image_a": t["image_a"], "image_b": t["image_b"],
                 "winner": winner, "worker_id": wid, "assignment_id": f"{wid}-{t['pair_id']}",
                 "time_s": round(time_s, 3), "served_left": t.get("left") or "a",
-                "created_at": (EPOCH + dt.timedelta(seconds=clock[wid])).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+                "created_at": _timestamp(clock[wid]),
                 "review": "approved", "source": "simulated",
                 "region": t.get("region"), "unit": t.get("unit", "front"),
             })
     return out
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("--tasks", required=True, metavar="FILE", help="pairs task table (pairs/tasks.jsonl)")
-    parser.add_argument("--panos", action="append", required=True, metavar="DIR",
-                        help="panos folder the task paths are relative to (repeat for several regions)")
-    parser.add_argument("--region", action="append", metavar="NAME", help="region name per --panos")
-    parser.add_argument("--out", required=True, metavar="FILE", help="judgements to write (crowd/judgements.jsonl)")
-    parser.add_argument("--noise", type=float, default=CrowdConfig.noise, help="probability of a flipped answer (default 0.1)")
-    parser.add_argument("--tie-rate", type=float, default=CrowdConfig.tie_rate, help="tie probability for near-equal pairs")
-    parser.add_argument("--workers", type=int, default=CrowdConfig.workers, help="number of simulated workers (default 5)")
-    parser.add_argument("--per-pair", type=int, default=CrowdConfig.per_pair, help="judgements per pair (default 1)")
-    parser.add_argument("--seed", type=int, default=CrowdConfig.seed, help="random seed (default 0)")
-    parser.add_argument("--force", action="store_true", help="overwrite --out even if it holds human judgements")
-
-
 def run(args) -> int:
-    from core.io import read_jsonl, write_jsonl
-
-    from ._data import region_of
-
+    """Run the ``simulate-rank`` stage for parsed arguments (``ranking.cli.simulate`` defines them)."""
     out = Path(args.out)
     if out.is_file() and not args.force:
         human = sum(r.get("source") != "simulated" for r in read_jsonl(out))

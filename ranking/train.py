@@ -17,19 +17,33 @@ crowd's) and the panos folder(s) its images live in. Output in ``--out``:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from core.errors import ConfigError, InputFileError
+from core.io import atomic_path, read_jsonl, sha256_file, write_json
+from pipeline.config import REGIONS_DIR, dataclass_from_section, load_region
 
+from ._data import load_image_cache, load_index, quiet, region_of
 from ._errors import NoJudgementsError, UnknownImagesError
+from .config import RankerConfig, TrainConfig
+from .model import build_model, huber_rank_loss, load_checkpoint, pick_device, save_checkpoint
+from .score import scores_for
+
+__all__ = ["HOW_TO_GET_JUDGEMENTS", "TrainConfig", "TrainingPairs", "configs_for", "data_hash", "fit_from_files",
+           "fit_pairs", "load_judgements", "pick_device", "resolve_images", "run", "split_pairs", "train_ranker",
+           "write_curve"]
 
 log = logging.getLogger(__name__)
 
@@ -41,40 +55,6 @@ HOW_TO_GET_JUDGEMENTS = (
 )
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Training settings; with the model's they form the ``[ranker]`` section of a region config."""
-
-    epochs: int = 12
-    batch_size: int = 32  # pairs per step
-    lr: float = 2e-3  # Adam
-    lr_schedule: str = "cosine"  # cosine (to 5% by the last epoch) | constant
-    weight_decay: float = 0.0
-    val_fraction: float = 0.2  # of pairs
-    patience: int = 4  # epochs without a better validation accuracy before stopping
-    seed: int = 0
-    flip: bool = True  # random horizontal flips (a mirrored street is as good a landmark)
-    device: str = "auto"  # auto | cpu | cuda
-    threads: int = 0  # torch intra-op threads; 0 = torch's default
-    unit: str = "front"  # front | panorama: what the judged images were
-
-    def __post_init__(self):
-        problems = []
-        if self.epochs < 1:
-            problems.append(f"epochs must be at least 1, got {self.epochs!r}")
-        if self.batch_size < 1:
-            problems.append(f"batch_size must be at least 1, got {self.batch_size!r}")
-        if not 0 <= self.val_fraction < 1:
-            problems.append(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
-        if self.lr_schedule not in {"cosine", "constant"}:
-            problems.append(f"lr_schedule must be cosine or constant, got {self.lr_schedule!r}")
-        if self.device not in {"auto", "cpu", "cuda"}:
-            problems.append(f"device must be auto, cpu or cuda, got {self.device!r}")
-        if problems:
-            msg = "ranker training: " + "; ".join(problems) + "."
-            raise ConfigError(msg)
-
-
 # ---------------------------------------------------------------------------------------------
 # Judgements
 
@@ -84,8 +64,6 @@ _JUDGEMENT_FIELDS = ("pair_id", "image_a", "image_b", "winner")
 
 def load_judgements(path: str | Path) -> list[dict]:
     """Read and validate a judgements file; raise with how to get one when there is none."""
-    from core.io import read_jsonl
-
     path = Path(path)
     if not path.is_file():
         msg = f"No preference judgements at {str(path)!r}; {HOW_TO_GET_JUDGEMENTS}."
@@ -167,15 +145,15 @@ def data_hash(judgements_path: str | Path, image_hashes: list[str]) -> str:
 # Training
 
 
-def pick_device(name: str):
-    import torch
+@dataclass(frozen=True)
+class TrainingPairs:
+    """The uint8 image cache and the judged pairs that index it: ``pos[k]`` was preferred over ``neg[k]``."""
 
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        msg = "--device cuda was asked for but torch sees no CUDA GPU; use --device auto or cpu."
-        raise ConfigError(msg)
-    return torch.device(name)
+    images: Any  # uint8 (N, 3, S, S) tensor, decoded once
+    pos: Any  # int64 (P,) rows of images: the training pairs' preferred images...
+    neg: Any  # ...and the others
+    val_pos: Any  # int64 (V,): the held-out pairs, likewise
+    val_neg: Any
 
 
 class _Deterministic:
@@ -188,8 +166,6 @@ class _Deterministic:
         self._warn_only = getattr(device, "type", "cpu") == "cuda"
 
     def __enter__(self):
-        import os
-
         import torch
 
         self._prev = torch.are_deterministic_algorithms_enabled()
@@ -231,20 +207,84 @@ def _score_all(model, images, idx, device, batch: int = 128):
 
 def _pair_metrics(scores, pos, neg, delta: float) -> tuple[float, float]:
     """Return (pairwise accuracy, mean Huber rank loss) given per-image scores; a tie in score counts half."""
-    from .model import huber_rank_loss
-
     sp, sn = scores[pos], scores[neg]
     acc = ((sp > sn).float() + 0.5 * (sp == sn).float()).mean().item()
     return acc, huber_rank_loss(sp, sn, delta).item()
 
 
-def train_ranker(images, pos, neg, val_pos, val_neg, model_cfg, cfg: TrainConfig, *,
-                 init_state: dict | None = None, progress: bool = True):
+class _Trainer:
+    """One seeded training run: the model, its Adam optimiser and schedule, the batch generator.
+
+    Built inside :class:`_Deterministic`; the order of the seeded steps (model init,
+    then every epoch's permutation and flips from one generator) fixes the result.
+    """
+
+    def __init__(self, data: TrainingPairs, model_cfg: RankerConfig, cfg: TrainConfig, device, init_state):
+        import torch
+
+        self.data, self.cfg, self.device, self.delta = data, cfg, device, model_cfg.huber_delta
+        torch.manual_seed(cfg.seed)
+        self.model = build_model(model_cfg).to(device)
+        if init_state is not None:
+            self.model.load_state_dict(init_state)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        total_steps = cfg.epochs * -(-len(data.pos) // cfg.batch_size)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda k: _lr_factor(k, total_steps, cfg.lr_schedule))
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.images = data.images.to(device) if device.type == "cuda" else data.images
+
+    def epoch(self) -> tuple[float, int]:
+        """Run one epoch over the training pairs in a seeded order; return (summed loss, pairs seen)."""
+        import torch
+
+        cfg, images, pos, neg = self.cfg, self.images, self.data.pos, self.data.neg
+        self.model.train()
+        perm = torch.randperm(len(pos), generator=self.gen)
+        total, steps = 0.0, 0
+        for b in perm.split(cfg.batch_size):
+            p, n = images[pos[b].to(images.device)], images[neg[b].to(images.device)]
+            if cfg.flip:
+                fp = torch.rand(len(b), generator=self.gen) < 0.5
+                fn = torch.rand(len(b), generator=self.gen) < 0.5
+                p = torch.where(fp.view(-1, 1, 1, 1).to(p.device), p.flip(-1), p)
+                n = torch.where(fn.view(-1, 1, 1, 1).to(n.device), n.flip(-1), n)
+            _, loss = self.model(p.to(self.device, non_blocking=True), n.to(self.device, non_blocking=True))
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            self.sched.step()
+            total += loss.item() * len(b)
+            steps += len(b)
+        return total, steps
+
+    def evaluate(self, pos, neg) -> tuple[float, float]:
+        """Return (pairwise accuracy, mean Huber rank loss) of ``pos[k]`` over ``neg[k]``; score each image once."""
+        import torch
+
+        idx = torch.unique(torch.cat([pos, neg])) if len(pos) else torch.empty(0, dtype=torch.long)
+        # Position of each image id inside idx, to index the per-image scores.
+        remap = torch.full((self.data.images.shape[0],), -1, dtype=torch.long)
+        remap[idx] = torch.arange(len(idx))
+        scores = _score_all(self.model, self.images, idx, self.device)
+        return _pair_metrics(scores, remap[pos], remap[neg], self.delta)
+
+
+def train_ranker(  # noqa: PLR0913 (the public call, five tensors positional; fit_pairs takes them bundled)
+    images, pos, neg, val_pos, val_neg, model_cfg: RankerConfig, cfg: TrainConfig, *,
+    init_state: dict | None = None, progress: bool = True,
+):
     """Train on (pos[k] preferred over neg[k]) rows of the uint8 ``images`` cache; return (model, report).
 
     ``pos``/``neg`` index the training pairs, ``val_pos``/``val_neg`` the held-out ones
     (all ``int64`` tensors into ``images``). Keeps the epoch of best validation accuracy.
     """
+    return fit_pairs(TrainingPairs(images, pos, neg, val_pos, val_neg), model_cfg, cfg,
+                     init_state=init_state, progress=progress)
+
+
+def fit_pairs(data: TrainingPairs, model_cfg: RankerConfig, cfg: TrainConfig, *,
+              init_state: dict | None = None, progress: bool = True):
+    """Train on ``data`` (see :func:`train_ranker`) with ``cfg.threads`` torch threads; return (model, report)."""
     import torch
 
     device = pick_device(cfg.device)
@@ -252,68 +292,32 @@ def train_ranker(images, pos, neg, val_pos, val_neg, model_cfg, cfg: TrainConfig
     try:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        return _train(images, pos, neg, val_pos, val_neg, model_cfg, cfg, device, init_state, progress)
+        return _train(data, model_cfg, cfg, device, init_state, progress)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(images, pos, neg, val_pos, val_neg, model_cfg, cfg, device, init_state, progress):
-    import copy
-
-    import torch
-    from tqdm import tqdm
-
-    from .model import build_model
-
+def _train(data: TrainingPairs, model_cfg: RankerConfig, cfg: TrainConfig, device, init_state, progress):
+    """Run the epochs with early stopping on held-out accuracy; return the best epoch's model and the report."""
     with _Deterministic(device):
-        torch.manual_seed(cfg.seed)
-        model = build_model(model_cfg).to(device)
-        if init_state is not None:
-            model.load_state_dict(init_state)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        total_steps = cfg.epochs * -(-len(pos) // cfg.batch_size)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: _lr_factor(k, total_steps, cfg.lr_schedule))
-        gen = torch.Generator().manual_seed(cfg.seed)
-        images_dev = images.to(device) if device.type == "cuda" else images
-        val_idx = torch.unique(torch.cat([val_pos, val_neg])) if len(val_pos) else torch.empty(0, dtype=torch.long)
-        # Position of each image id inside val_idx, to index the per-image val scores.
-        remap = torch.full((images.shape[0],), -1, dtype=torch.long)
-        remap[val_idx] = torch.arange(len(val_idx))
+        run = _Trainer(data, model_cfg, cfg, device, init_state)
         history, best, best_state, bad, stopped = [], None, None, 0, False
         t0 = time.perf_counter()
         n_seen = 0
         bar = tqdm(range(1, cfg.epochs + 1), desc="ranker", unit="epoch", disable=not progress, leave=False)
         for epoch in bar:
-            model.train()
-            perm = torch.randperm(len(pos), generator=gen)
-            total, steps = 0.0, 0
-            for b in perm.split(cfg.batch_size):
-                p, n = images_dev[pos[b].to(images_dev.device)], images_dev[neg[b].to(images_dev.device)]
-                if cfg.flip:
-                    fp = torch.rand(len(b), generator=gen) < 0.5
-                    fn = torch.rand(len(b), generator=gen) < 0.5
-                    p = torch.where(fp.view(-1, 1, 1, 1).to(p.device), p.flip(-1), p)
-                    n = torch.where(fn.view(-1, 1, 1, 1).to(n.device), n.flip(-1), n)
-                _, loss = model(p.to(device, non_blocking=True), n.to(device, non_blocking=True))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                sched.step()
-                total += loss.item() * len(b)
-                steps += len(b)
+            total, steps = run.epoch()
             n_seen += steps
             row = {"epoch": epoch, "train_loss": total / max(steps, 1)}
-            if len(val_pos):
-                s = _score_all(model, images_dev, val_idx, device)
-                row["val_accuracy"], row["val_loss"] = _pair_metrics(s, remap[val_pos], remap[val_neg],
-                                                                     model_cfg.huber_delta)
+            if len(data.val_pos):
+                row["val_accuracy"], row["val_loss"] = run.evaluate(data.val_pos, data.val_neg)
                 key = (row["val_accuracy"], -row["val_loss"])
             else:
                 key = (epoch, 0.0)  # nothing held out: keep the last epoch
             history.append(row)
             bar.set_postfix({k: round(v, 3) for k, v in row.items() if k != "epoch"})
             if best is None or key > best:
-                best, best_state, bad = key, copy.deepcopy(model.state_dict()), 0
+                best, best_state, bad = key, copy.deepcopy(run.model.state_dict()), 0
                 best_epoch = epoch
             else:
                 bad += 1
@@ -321,12 +325,8 @@ def _train(images, pos, neg, val_pos, val_neg, model_cfg, cfg, device, init_stat
                     stopped = True
                     break
         seconds = time.perf_counter() - t0
-        model.load_state_dict(best_state)
-        train_idx = torch.unique(torch.cat([pos, neg])) if len(pos) else torch.empty(0, dtype=torch.long)
-        s_train = _score_all(model, images_dev, train_idx, device)
-        remap_t = torch.full((images.shape[0],), -1, dtype=torch.long)
-        remap_t[train_idx] = torch.arange(len(train_idx))
-        train_acc, train_loss = _pair_metrics(s_train, remap_t[pos], remap_t[neg], model_cfg.huber_delta)
+        run.model.load_state_dict(best_state)
+        train_acc, train_loss = run.evaluate(data.pos, data.neg)
     best_row = history[best_epoch - 1]
     report = {
         "best_epoch": best_epoch,
@@ -340,7 +340,7 @@ def _train(images, pos, neg, val_pos, val_neg, model_cfg, cfg, device, init_stat
         "device": device.type,
         "timing": {"train_seconds": round(seconds, 3), "pairs_per_s": round(n_seen / max(seconds, 1e-9), 2)},
     }
-    return model.eval(), report
+    return run.model.eval(), report
 
 
 def write_curve(path: str | Path, history: list[dict], *, best_epoch: int, title: str) -> None:
@@ -349,8 +349,6 @@ def write_curve(path: str | Path, history: list[dict], *, best_epoch: int, title
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from core.io import atomic_path
 
     ep = [h["epoch"] for h in history]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(8, 3), dpi=100)
@@ -377,43 +375,8 @@ def write_curve(path: str | Path, history: list[dict], *, best_epoch: int, title
     plt.close(fig)
 
 
-def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], out_dir: str | Path, *,
-                   model_cfg=None, cfg: TrainConfig = TrainConfig(), regions: list[str] | None = None,
-                   resume: bool = False, progress: bool = True) -> dict:
-    """Train from a judgements file and panos folders; write model.pt, metrics.json, curve.png. Return metrics."""
-    import torch
-
-    from core.io import write_json
-
-    from ._data import load_image_cache, load_index, sha256_file
-    from .model import RankerConfig, load_checkpoint, save_checkpoint
-
-    model_cfg = model_cfg or RankerConfig()
-    out_dir = Path(out_dir)
-    pick_device(cfg.device)  # fail before any slow work
-    init_state = None
-    if resume:
-        _, payload = load_checkpoint(out_dir / "model.pt", expect=model_cfg)
-        init_state = payload["state_dict"]
-    judgements = load_judgements(judgements_path)
-    regions = regions or [None] * len(panos_dirs)
-    indexes = [load_index(p, unit=cfg.unit, region=r) for p, r in zip(panos_dirs, regions)]
-    n_all = len(judgements)
-    rejected = sum(j.get("review") == "rejected" for j in judgements)
-    judgements = [j for j in judgements if j.get("review") != "rejected"]
-    if not judgements:
-        msg = f"All {n_all:,} judgements in {str(judgements_path)!r} were rejected in review; {HOW_TO_GET_JUDGEMENTS}."
-        raise NoJudgementsError(msg)
-    loc_a, loc_b = resolve_images(judgements, indexes)
-
-    # Cache only the images the judgements use, each decoded once.
-    used = sorted(set(loc_a) | set(loc_b))
-    slot = {loc: k for k, loc in enumerate(used)}
-    paths = [indexes[k]["image_path"].iat[row] for k, row in used]
-    images = load_image_cache(paths, model_cfg.input_size, desc="loading judged images")
-    dhash = data_hash(judgements_path, [sha256_file(p) for p in paths])
-
-    val_ids = split_pairs([j["pair_id"] for j in judgements], cfg.val_fraction, cfg.seed)
+def _decided_rows(judgements: list[dict], loc_a: list, loc_b: list, slot: dict, val_ids: set[str]):
+    """Split the judgements by pair into train / val (winner slot, loser slot) rows; count ties and pairs."""
     rows = {"train": ([], []), "val": ([], [])}
     ties = {"train": 0, "val": 0}
     pairs = {"train": set(), "val": set()}
@@ -426,14 +389,71 @@ def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], ou
         win, lose = (la, lb) if j["winner"] == "a" else (lb, la)
         rows[side][0].append(slot[win])
         rows[side][1].append(slot[lose])
+    return rows, ties, pairs
+
+
+def _reviewed(judgements_path: str | Path, judgements: list[dict]) -> tuple[list[dict], int]:
+    """Return the judgements not rejected in review, and how many were rejected; raise when none is left."""
+    rejected = sum(j.get("review") == "rejected" for j in judgements)
+    kept = [j for j in judgements if j.get("review") != "rejected"]
+    if not kept:
+        msg = (f"All {len(judgements):,} judgements in {str(judgements_path)!r} were rejected in review; "
+               f"{HOW_TO_GET_JUDGEMENTS}.")
+        raise NoJudgementsError(msg)
+    return kept, rejected
+
+
+def _write_outputs(out_dir: Path, model, metrics: dict, cfg: TrainConfig, history: list[dict]) -> None:
+    """Write model.pt, metrics.json (with the model hash) and curve.png into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics["model_hash"] = save_checkpoint(out_dir / "model.pt", model, data_hash=metrics["data_hash"],
+                                            metrics=metrics, train_config=dataclasses.asdict(cfg))
+    write_json(out_dir / "metrics.json", metrics)
+    acc, sources = metrics["val_accuracy"], metrics["sources"]
+    title = (f"Siamese ranker, {metrics['n_train_judgements']:,} train / {metrics['n_val_judgements']:,} val "
+             f"judgements; best val acc {acc:.3f}" if acc is not None else "Siamese ranker (no held-out pairs)")
+    if sources.get("simulated"):
+        title += f" (simulated crowd: {sources['simulated']:,})"
+    write_curve(out_dir / "curve.png", history, best_epoch=metrics["best_epoch"], title=title)
+
+
+def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], out_dir: str | Path, *,
+                   model_cfg=None, cfg: TrainConfig = TrainConfig(), regions: list[str] | None = None,
+                   resume: bool = False, progress: bool = True) -> dict:
+    """Train from a judgements file and panos folders; write model.pt, metrics.json, curve.png. Return metrics."""
+    import torch
+
+    model_cfg = model_cfg or RankerConfig()
+    out_dir = Path(out_dir)
+    pick_device(cfg.device)  # fail before any slow work
+    init_state = None
+    if resume:
+        _, payload = load_checkpoint(out_dir / "model.pt", expect=model_cfg)
+        init_state = payload["state_dict"]
+    judgements = load_judgements(judgements_path)
+    regions = regions or [None] * len(panos_dirs)
+    indexes = [load_index(p, unit=cfg.unit, region=r) for p, r in zip(panos_dirs, regions)]
+    n_all = len(judgements)
+    judgements, rejected = _reviewed(judgements_path, judgements)
+    loc_a, loc_b = resolve_images(judgements, indexes)
+
+    # Cache only the images the judgements use, each decoded once.
+    used = sorted(set(loc_a) | set(loc_b))
+    slot = {loc: k for k, loc in enumerate(used)}
+    paths = [indexes[k]["image_path"].iat[row] for k, row in used]
+    images = load_image_cache(paths, model_cfg.input_size, desc="loading judged images")
+    dhash = data_hash(judgements_path, [sha256_file(p) for p in paths])
+
+    val_ids = split_pairs([j["pair_id"] for j in judgements], cfg.val_fraction, cfg.seed)
+    rows, ties, pairs = _decided_rows(judgements, loc_a, loc_b, slot, val_ids)
     if not rows["train"][0]:
         msg = (f"{str(judgements_path)!r} has no decided (non-tie) judgements on training pairs "
                f"({ties['train'] + ties['val']:,} ties); {HOW_TO_GET_JUDGEMENTS}.")
         raise NoJudgementsError(msg)
     t = {k: (torch.tensor(v[0], dtype=torch.long), torch.tensor(v[1], dtype=torch.long)) for k, v in rows.items()}
 
-    model, report = train_ranker(images, *t["train"], *t["val"], model_cfg, cfg,
-                                 init_state=init_state, progress=progress)
+    model, report = fit_pairs(TrainingPairs(images, *t["train"], *t["val"]), model_cfg, cfg,
+                              init_state=init_state, progress=progress)
     sources: dict[str, int] = {}
     for j in judgements:
         sources[j.get("source", "human")] = sources.get(j.get("source", "human"), 0) + 1
@@ -457,16 +477,7 @@ def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], ou
         "resumed": bool(resume),
         **report,
     }
-    out_dir.mkdir(parents=True, exist_ok=True)
-    metrics["model_hash"] = save_checkpoint(out_dir / "model.pt", model, data_hash=dhash, metrics=metrics,
-                                            train_config=dataclasses.asdict(cfg))
-    write_json(out_dir / "metrics.json", metrics)
-    acc = metrics["val_accuracy"]
-    title = (f"Siamese ranker, {metrics['n_train_judgements']:,} train / {metrics['n_val_judgements']:,} val "
-             f"judgements; best val acc {acc:.3f}" if acc is not None else "Siamese ranker (no held-out pairs)")
-    if sources.get("simulated"):
-        title += f" (simulated crowd: {sources['simulated']:,})"
-    write_curve(out_dir / "curve.png", report["history"], best_epoch=report["best_epoch"], title=title)
+    _write_outputs(out_dir, model, metrics, cfg, report["history"])
     return metrics
 
 
@@ -476,10 +487,6 @@ def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], ou
 
 def configs_for(regions: list[str] | None, overrides: dict):
     """Return (RankerConfig, TrainConfig) from the region's ``[ranker]`` section plus CLI overrides."""
-    from pipeline.config import REGIONS_DIR, dataclass_from_section, load_region
-
-    from .model import RankerConfig
-
     raw, where = {}, "defaults"
     if regions and regions[0] and (REGIONS_DIR / f"{regions[0]}.toml").is_file():
         rc = load_region(regions[0])
@@ -497,32 +504,8 @@ def configs_for(regions: list[str] | None, overrides: dict):
     return m, t
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("--judgements", required=True, metavar="FILE",
-                        help="preference judgements (crowd/judgements.jsonl: app export or simulate-rank)")
-    parser.add_argument("--panos", action="append", required=True, metavar="DIR",
-                        help="panos folder holding the judged images (repeat for several regions)")
-    parser.add_argument("--region", action="append", metavar="NAME",
-                        help="region name per --panos (default: the folder above panos/); its config's [ranker] sets defaults")
-    parser.add_argument("--out", required=True, metavar="DIR", help="ranker folder to write (model.pt, metrics.json, curve.png)")
-    parser.add_argument("--epochs", type=int, help="maximum epochs (default 12, or the config's)")
-    parser.add_argument("--seed", type=int, help="random seed (default 0, or the config's)")
-    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto: a GPU when present)")
-    parser.add_argument("--batch-size", type=int, help="pairs per step (default 32)")
-    parser.add_argument("--lr", type=float, help="Adam learning rate (default 2e-3, cosine-decayed)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 is fastest on a busy machine)")
-    parser.add_argument("--input-size", type=int, help="image side in pixels (default 128)")
-    parser.add_argument("--backbone", choices=["small", "resnet101"], help="small (the paper's CNN) or resnet101 (extra install)")
-    parser.add_argument("--resnet-weights", metavar="FILE", help="torchvision ResNet-101 state dict for --backbone resnet101")
-    parser.add_argument("--unit", choices=["front", "panorama"], help="what the judged images are (default front)")
-    parser.add_argument("--resume", action="store_true", help="start from --out/model.pt (must match the config)")
-    parser.add_argument("--no-score", action="store_true", help="skip scoring every indexed view after training")
-
-
 def run(args) -> int:
-    from ._data import quiet, region_of
-    from .score import scores_for
-
+    """Run the ``ranker`` stage for parsed arguments (``ranking.cli.train`` defines them); train, then score."""
     regions = args.region or [region_of(p) for p in args.panos]
     if len(regions) != len(args.panos):
         msg = f"Give one --region per --panos folder; got {len(regions)} for {len(args.panos)}."
@@ -532,8 +515,9 @@ def run(args) -> int:
         "lr": args.lr, "threads": args.threads, "input_size": args.input_size, "backbone": args.backbone,
         "resnet_weights": args.resnet_weights, "unit": args.unit,
     })
+    progress = not (getattr(args, "quiet", False) or quiet())
     metrics = fit_from_files(args.judgements, args.panos, args.out, model_cfg=model_cfg, cfg=cfg,
-                             regions=regions, resume=args.resume, progress=not (getattr(args, "quiet", False) or quiet()))
+                             regions=regions, resume=args.resume, progress=progress)
     acc = metrics["val_accuracy"]
     log.info("Trained the ranker on %s judgements of %s pairs (%s ties excluded): held-out pairwise accuracy %s "
              "on %s pairs (chance 0.50), best epoch %d of %d -> %s",

@@ -32,7 +32,7 @@ import re
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import parse_qs, urlencode, urlsplit
 
@@ -85,6 +85,14 @@ def jpeg(arr: np.ndarray, quality: int = 92) -> bytes:
     return buf.getvalue()
 
 
+J = "application/json"  # the Content-Type of every JSON answer
+
+
+def _dumps(obj) -> bytes:
+    """A JSON answer's body."""
+    return json.dumps(obj).encode()
+
+
 @dataclass
 class FakePano:
     pano_id: str
@@ -108,30 +116,37 @@ class Fault:
     params: dict = field(default_factory=dict)
 
 
-class FakeStreetView:
-    """Serve the fake APIs on ``self.url`` (``with FakeStreetView(panos) as srv: ...``)."""
+@dataclass(frozen=True)
+class FakeOptions:
+    """How a ``FakeStreetView`` answers: its credentials, image sizes, tiles on or off, added latency."""
 
-    def __init__(
-        self,
-        panos: list[FakePano],
-        *,
-        api_key: str = "AIzaFAKE-test-key-0123456789",
-        mapillary_token: str = "MLY|fake|token-9876543210",
-        image_width: int = 1024,
-        image_height: int = 512,
-        tile_size: int = 256,
-        thumb_width: int = 512,
-        tiles_enabled: bool = True,
-        latency_s: float = 0.0,
-    ):
+    api_key: str = "AIzaFAKE-test-key-0123456789"
+    mapillary_token: str = "MLY|fake|token-9876543210"
+    image_width: int = 1024
+    image_height: int = 512
+    tile_size: int = 256
+    thumb_width: int = 512
+    tiles_enabled: bool = True
+    latency_s: float = 0.0
+
+
+class FakeStreetView:
+    """Serve the fake APIs on ``self.url`` (``with FakeStreetView(panos) as srv: ...``).
+
+    The options come as a ``FakeOptions``, or as its fields by keyword
+    (``FakeStreetView(panos, latency_s=0.02)``); keywords override ``options``.
+    """
+
+    def __init__(self, panos: list[FakePano], options: FakeOptions | None = None, **overrides):
+        opts = replace(options or FakeOptions(), **overrides)
         self.panos = {p.pano_id: p for p in panos}
-        self.api_key = api_key
-        self.mapillary_token = mapillary_token
-        self.image_width, self.image_height, self.tile_size = image_width, image_height, tile_size
-        self.thumb_width = thumb_width
-        self.tiles_enabled = tiles_enabled
+        self.api_key = opts.api_key
+        self.mapillary_token = opts.mapillary_token
+        self.image_width, self.image_height, self.tile_size = opts.image_width, opts.image_height, opts.tile_size
+        self.thumb_width = opts.thumb_width
+        self.tiles_enabled = opts.tiles_enabled
         self.metadata_pano_ids = True  # False: the metadata omits pano_id, so clients must use panoIds
-        self.latency_s = latency_s
+        self.latency_s = opts.latency_s
         self.faults: list[Fault] = []
         self.counts: dict[str, int] = {}
         self.requests: list[tuple[str, str, dict]] = []
@@ -281,7 +296,8 @@ class _Handler(BaseHTTPRequestHandler):
     def _fault(self, f: Fault, method, path, q, body) -> bool:
         """Answer with fault ``f``; return False when the normal answer should follow."""
         if f.kind == "429":
-            self._send(429, b'{"error": {"code": 429, "status": "RESOURCE_EXHAUSTED"}}', headers={"Retry-After": str(f.params.get("retry_after", 1))})
+            self._send(429, b'{"error": {"code": 429, "status": "RESOURCE_EXHAUSTED"}}',
+                       headers={"Retry-After": str(f.params.get("retry_after", 1))})
         elif f.kind == "500":
             self._send(500, b'{"error": {"code": 500, "status": "INTERNAL"}}')
         elif f.kind == "403":
@@ -317,74 +333,98 @@ class _Handler(BaseHTTPRequestHandler):
     # -------------------------------------------------------------- the APIs
 
     def _render(self, method, path, q, body, fault: Fault | None = None) -> tuple[int, bytes, str]:
-        fake = self.server_fake
-        J = "application/json"
         if path == "/maps/api/streetview/metadata":
-            if q.get("key") != fake.api_key:
-                return 200, json.dumps({"error_message": "The provided API key is invalid.", "status": "REQUEST_DENIED"}).encode(), J
-            if fault is not None and fault.kind == "status":
-                return 200, json.dumps({"status": fault.params["status"]}).encode(), J
-            pano = self._find_pano(q)
-            if pano is None:
-                return 200, json.dumps({"status": "ZERO_RESULTS"}).encode(), J
-            meta = {"copyright": pano.copyright, "date": pano.date, "location": {"lat": pano.lat, "lng": pano.lon}, "status": "OK"}
-            if fake.metadata_pano_ids:
-                meta["pano_id"] = pano.pano_id
-            return 200, json.dumps(meta).encode(), J
+            return self._static_metadata(q, fault)
         if path == "/maps/api/streetview":
-            if q.get("key") != fake.api_key:
-                return 403, b"The Google Maps Platform server rejected your request. The provided API key is invalid.", "text/plain"
-            pano = self._find_pano(q)
-            if pano is None:
-                return 404, b"", "image/jpeg"
-            w, h = (int(v) for v in q.get("size", "640x640").split("x"))
-            if w > 640 or h > 640:
-                return 400, b"size too large", "text/plain"
-            heading, pitch, fov = float(q.get("heading", 0)), float(q.get("pitch", 0)), float(q.get("fov", 90))
-            key = ("static", w, h, heading, pitch, fov)
-            return 200, fake._cached(key, lambda: jpeg(world_perspective(w, h, heading, pitch, fov))), "image/jpeg"
+            return self._static_image(q)
         if path == "/v1/createSession":
-            if q.get("key") != fake.api_key:
-                return 400, json.dumps({"error": {"code": 400, "message": "API key not valid.", "status": "INVALID_ARGUMENT"}}).encode(), J
-            if not fake.tiles_enabled:
-                return 403, json.dumps({"error": {"code": 403, "message": "Map Tiles API has not been used in project 123 before or it is disabled.", "status": "PERMISSION_DENIED"}}).encode(), J
-            req = json.loads(body or b"{}")
-            if req.get("mapType") != "streetview":
-                return 400, json.dumps({"error": {"code": 400, "message": "mapType", "status": "INVALID_ARGUMENT"}}).encode(), J
-            with fake._lock:
-                tok = f"sess-{len(fake.sessions) + 1}"
-                fake.sessions.add(tok)
-            return 200, json.dumps({"session": tok, "expiry": str(int(time.time()) + 3600), "tileWidth": fake.tile_size, "tileHeight": fake.tile_size, "imageFormat": "jpeg"}).encode(), J
+            return self._create_session(q, body)
         if path.startswith("/v1/streetview/"):
-            if q.get("key") != fake.api_key or q.get("session") not in fake.sessions:
-                return 403, json.dumps({"error": {"code": 403, "message": "session or key invalid", "status": "PERMISSION_DENIED"}}).encode(), J
-            if path == "/v1/streetview/panoIds":
-                req = json.loads(body or b"{}")
-                r = float(req.get("radius", 50))
-                ids = []
-                for loc in req.get("locations", []):
-                    p = fake.nearest(float(loc["lat"]), float(loc["lng"]), r)
-                    ids.append(p.pano_id if p else "")
-                return 200, json.dumps({"panoIds": ids}).encode(), J
-            pano = fake.panos.get(q.get("panoId", ""))
-            if pano is None:
-                return 404, json.dumps({"error": {"code": 404, "message": "Panorama not found.", "status": "NOT_FOUND"}}).encode(), J
-            if path == "/v1/streetview/metadata":
-                return 200, json.dumps({
-                    "panoId": pano.pano_id, "lat": pano.lat, "lng": pano.lon, "originalLat": pano.lat,
-                    "originalLng": pano.lon, "date": pano.date, "imageHeight": fake.image_height,
-                    "imageWidth": fake.image_width, "tileHeight": fake.tile_size, "tileWidth": fake.tile_size,
-                    "heading": pano.heading, "tilt": 90.0, "roll": 0.0, "imageryType": "outdoor",
-                    "copyright": pano.copyright, "links": [],
-                }).encode(), J
-            m = re.fullmatch(r"/v1/streetview/tiles/(\d+)/(\d+)/(\d+)", path)
-            if m:
-                z, x, y = (int(g) for g in m.groups())
-                return self._tile(pano, z, x, y)
-            return 404, b"{}", J
+            return self._tiles_api(path, q, body)
         if path.startswith("/mapillary"):
             return self._mapillary(path[len("/mapillary"):], q)
         return 404, b'{"error": "no such endpoint"}', J
+
+    def _static_metadata(self, q, fault: Fault | None) -> tuple[int, bytes, str]:
+        """The Street View Static API's metadata endpoint."""
+        fake = self.server_fake
+        if q.get("key") != fake.api_key:
+            return 200, _dumps({"error_message": "The provided API key is invalid.", "status": "REQUEST_DENIED"}), J
+        if fault is not None and fault.kind == "status":
+            return 200, _dumps({"status": fault.params["status"]}), J
+        pano = self._find_pano(q)
+        if pano is None:
+            return 200, _dumps({"status": "ZERO_RESULTS"}), J
+        meta = {"copyright": pano.copyright, "date": pano.date, "location": {"lat": pano.lat, "lng": pano.lon},
+                "status": "OK"}
+        if fake.metadata_pano_ids:
+            meta["pano_id"] = pano.pano_id
+        return 200, _dumps(meta), J
+
+    def _static_image(self, q) -> tuple[int, bytes, str]:
+        """The Street View Static API: one perspective view."""
+        fake = self.server_fake
+        if q.get("key") != fake.api_key:
+            return (403, b"The Google Maps Platform server rejected your request. The provided API key is invalid.",
+                    "text/plain")
+        pano = self._find_pano(q)
+        if pano is None:
+            return 404, b"", "image/jpeg"
+        w, h = (int(v) for v in q.get("size", "640x640").split("x"))
+        if w > 640 or h > 640:
+            return 400, b"size too large", "text/plain"
+        heading, pitch, fov = float(q.get("heading", 0)), float(q.get("pitch", 0)), float(q.get("fov", 90))
+        key = ("static", w, h, heading, pitch, fov)
+        return 200, fake._cached(key, lambda: jpeg(world_perspective(w, h, heading, pitch, fov))), "image/jpeg"
+
+    def _create_session(self, q, body) -> tuple[int, bytes, str]:
+        """The Map Tiles API's createSession: a session token for the Street View tiles."""
+        fake = self.server_fake
+        if q.get("key") != fake.api_key:
+            return 400, _dumps({"error": {"code": 400, "message": "API key not valid.",
+                                          "status": "INVALID_ARGUMENT"}}), J
+        if not fake.tiles_enabled:
+            msg = "Map Tiles API has not been used in project 123 before or it is disabled."
+            return 403, _dumps({"error": {"code": 403, "message": msg, "status": "PERMISSION_DENIED"}}), J
+        req = json.loads(body or b"{}")
+        if req.get("mapType") != "streetview":
+            return 400, _dumps({"error": {"code": 400, "message": "mapType", "status": "INVALID_ARGUMENT"}}), J
+        with fake._lock:
+            tok = f"sess-{len(fake.sessions) + 1}"
+            fake.sessions.add(tok)
+        return 200, _dumps({"session": tok, "expiry": str(int(time.time()) + 3600), "tileWidth": fake.tile_size,
+                            "tileHeight": fake.tile_size, "imageFormat": "jpeg"}), J
+
+    def _tiles_api(self, path, q, body) -> tuple[int, bytes, str]:
+        """The Map Tiles API's Street View endpoints: panoIds, metadata and tiles."""
+        fake = self.server_fake
+        if q.get("key") != fake.api_key or q.get("session") not in fake.sessions:
+            return 403, _dumps({"error": {"code": 403, "message": "session or key invalid",
+                                          "status": "PERMISSION_DENIED"}}), J
+        if path == "/v1/streetview/panoIds":
+            req = json.loads(body or b"{}")
+            r = float(req.get("radius", 50))
+            ids = []
+            for loc in req.get("locations", []):
+                p = fake.nearest(float(loc["lat"]), float(loc["lng"]), r)
+                ids.append(p.pano_id if p else "")
+            return 200, _dumps({"panoIds": ids}), J
+        pano = fake.panos.get(q.get("panoId", ""))
+        if pano is None:
+            return 404, _dumps({"error": {"code": 404, "message": "Panorama not found.", "status": "NOT_FOUND"}}), J
+        if path == "/v1/streetview/metadata":
+            return 200, _dumps({
+                "panoId": pano.pano_id, "lat": pano.lat, "lng": pano.lon, "originalLat": pano.lat,
+                "originalLng": pano.lon, "date": pano.date, "imageHeight": fake.image_height,
+                "imageWidth": fake.image_width, "tileHeight": fake.tile_size, "tileWidth": fake.tile_size,
+                "heading": pano.heading, "tilt": 90.0, "roll": 0.0, "imageryType": "outdoor",
+                "copyright": pano.copyright, "links": [],
+            }), J
+        m = re.fullmatch(r"/v1/streetview/tiles/(\d+)/(\d+)/(\d+)", path)
+        if m:
+            z, x, y = (int(g) for g in m.groups())
+            return self._tile(pano, z, x, y)
+        return 404, b"{}", J
 
     def _find_pano(self, q) -> FakePano | None:
         fake = self.server_fake
@@ -414,7 +454,6 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _mapillary(self, sub: str, q) -> tuple[int, bytes, str]:
         fake = self.server_fake
-        J = "application/json"
         if sub.startswith("/cdn/"):
             m = re.fullmatch(r"/cdn/([^/]+)\.jpg", sub)
             pano = fake.panos.get(m.group(1)) if m else None
@@ -425,17 +464,20 @@ class _Handler(BaseHTTPRequestHandler):
             if str(current) != q.get("sig"):
                 return 403, b"URL signature expired", "text/plain"
             w = fake.thumb_width
-            return 200, fake._cached(("thumb", pano.pano_id, w), lambda: jpeg(fake.raw_equirect(pano, w, w // 2))), "image/jpeg"
+            thumb = fake._cached(("thumb", pano.pano_id, w), lambda: jpeg(fake.raw_equirect(pano, w, w // 2)))
+            return 200, thumb, "image/jpeg"
         auth = self.headers.get("Authorization", "")
         if auth != f"OAuth {fake.mapillary_token}" and q.get("access_token") != fake.mapillary_token:
-            return 401, json.dumps({"error": {"message": "Invalid OAuth access token - Cannot parse access token", "type": "OAuthException", "code": 190}}).encode(), J
+            msg = "Invalid OAuth access token - Cannot parse access token"
+            return 401, _dumps({"error": {"message": msg, "type": "OAuthException", "code": 190}}), J
         if sub == "/images":
             if "fields" not in q:
                 return 400, b'{"error": {"message": "fields required"}}', J
             w, s, e, n = (float(v) for v in q["bbox"].split(","))
             limit = int(q.get("limit", 2000))
             after = int(q.get("after", 0))
-            inside = [p for p in sorted(fake.panos.values(), key=lambda p: p.pano_id) if s <= p.lat <= n and w <= p.lon <= e]
+            inside = [p for p in sorted(fake.panos.values(), key=lambda p: p.pano_id)
+                      if s <= p.lat <= n and w <= p.lon <= e]
             page = inside[after : after + limit]
             data = [{
                 "id": p.pano_id, "is_pano": p.is_pano, "camera_type": p.camera_type,
@@ -447,7 +489,8 @@ class _Handler(BaseHTTPRequestHandler):
             out = {"data": data}
             if after + limit < len(inside):
                 nq = {**q, "after": str(after + limit), "access_token": fake.mapillary_token}
-                out["paging"] = {"cursors": {"after": str(after + limit)}, "next": f"{fake.url}/mapillary/images?{urlencode(nq)}"}
+                out["paging"] = {"cursors": {"after": str(after + limit)},
+                                 "next": f"{fake.url}/mapillary/images?{urlencode(nq)}"}
             return 200, json.dumps(out).encode(), J
         m = re.fullmatch(r"/([^/]+)", sub)
         pano = fake.panos.get(m.group(1)) if m else None
@@ -456,7 +499,8 @@ class _Handler(BaseHTTPRequestHandler):
         with fake._lock:
             sig = fake._sig.get(pano.pano_id, 0) + 1
             fake._sig[pano.pano_id] = sig
-        return 200, json.dumps({"id": pano.pano_id, "thumb_2048_url": f"{fake.url}/mapillary/cdn/{pano.pano_id}.jpg?sig={sig}"}).encode(), J
+        thumb_url = f"{fake.url}/mapillary/cdn/{pano.pano_id}.jpg?sig={sig}"
+        return 200, _dumps({"id": pano.pano_id, "thumb_2048_url": thumb_url}), J
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -171,7 +171,8 @@ def emulate(doc: dict) -> Behaviour:
                     inside = _in_box(el["lat"], el["lon"], st["bbox"])
                 else:
                     inside = any(
-                        n in nodes and _in_box(nodes[n]["lat"], nodes[n]["lon"], st["bbox"]) for n in el.get("nodes", [])
+                        n in nodes and _in_box(nodes[n]["lat"], nodes[n]["lon"], st["bbox"])
+                        for n in el.get("nodes", [])
                     )
                 if inside:
                     matched[(el["type"], el["id"])] = el

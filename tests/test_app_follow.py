@@ -20,7 +20,8 @@ GOLD_ACTIONS = [0] * 5 + [6] + [0] * 4 + [6] + [0] * 3  # relative: 0 straight o
 
 @pytest.fixture
 def fapp(tmp_path):
-    app = make_app(tmp_path, FAST_FOLLOW_S=0.0, FAST_FOLLOW_STEP_S=0.0, REVIEW_SAMPLE_FIRST=0)
+    # SIMULATED_CROWD: the stand-in followers arrive on the simulated crowd's own platform.
+    app = make_app(tmp_path, FAST_FOLLOW_S=0.0, FAST_FOLLOW_STEP_S=0.0, REVIEW_SAMPLE_FIRST=0, SIMULATED_CROWD=True)
     yield app
     app.extensions["t2n_db"]["engine"].dispose()
 
@@ -455,7 +456,7 @@ def test_simulated_followers_walk_through_the_app_over_http(described):
     from werkzeug.serving import make_server
 
     from app_conftest_helpers import SECRET
-    from annotation_ui.simulate import app_oracle, run_simulated_followers
+    from annotation_ui.simulated.runner import app_oracle, run_simulated_followers
 
     from annotation_ui.models import Worker, utcnow
 
@@ -465,7 +466,7 @@ def test_simulated_followers_walk_through_the_app_over_http(described):
         importer.publish(s, region=REGION, kind="follow", workers_per_item=3, reward_cents=25)
         # Qualified already (testville's random gold pairs are no test of the stand-in's eye).
         for i in (1, 2, 3):
-            s.add(Worker(id=f"selfhosted:sim-{i:03d}", platform="selfhosted", external_id=f"sim-{i:03d}",
+            s.add(Worker(id=f"simulated:sim-{i:03d}", platform="simulated", external_id=f"sim-{i:03d}",
                          source="simulated", qualified_at=utcnow()))
         s.commit()
     srv = make_server("127.0.0.1", 0, app, threaded=True)

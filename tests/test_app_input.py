@@ -21,7 +21,7 @@ import sqlalchemy as sa
 from app_conftest_helpers import app, client  # noqa: F401  (fixtures)
 from app_conftest_helpers import (PASSWORD, PAYLOADS, REGION, app_config, claim, csrf_of, describe_as, make_app,
                                   publish_follows, qualified_worker, route_form, shared_region_data)
-from annotation_ui import db, quality, worker
+from annotation_ui import db, qualification, quality
 from annotation_ui.models import Batch, Payment, Region, Submission, Worker
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -124,7 +124,7 @@ def test_the_qualification_finds_street_names_written_decomposed():
     answer = {"landmarks": ["A tall yellow building with a clock", "The green kiosk by the park"],
               "directions": [unicodedata.normalize("NFD", f"Go straight along {NFD_STREET} now"),
                              "Turn left at the second crossing here"]}
-    reasons = worker.qualification_reasons(answer, pats, min_words=3)
+    reasons = qualification.qualification_reasons(answer, pats, min_words=3)
     assert f"Directions 1 uses a street name ({NFD_STREET}); please describe what you can see instead." in reasons
 
 

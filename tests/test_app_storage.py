@@ -289,16 +289,25 @@ def test_export_writes_both_files_in_the_documented_format(sapp, tmp_path):
     assert not list(out.glob(".*tmp*"))  # atomic: no temporary files left behind
 
 
-def test_simulated_workers_are_labelled(app, tmp_path):
-    client = app.test_client()
-    base = arrive(client, "sim-007")
-    qualify_directly(app, "sim-007")
-    path, html = claim(client, base, "describe")
-    client.post(path, data=route_form(html))
-    out = tmp_path / "x"
-    app.test_cli_runner().invoke(args=["export", "--out", str(out)])
-    rec = json.loads((out / "descriptions.jsonl").read_text())
-    assert rec["source"] == "simulated" and rec["platform"] == "simulated"
+def test_simulated_workers_are_labelled(tmp_path):
+    # The simulated crowd arrives on its own platform (on only with SIMULATED_CROWD), whatever its ids say.
+    from app_conftest_helpers import SECRET
+
+    from annotation_ui.platforms import simulated_arrival_path
+
+    app = make_app(tmp_path, SIMULATED_CROWD=True)
+    try:
+        client = app.test_client()
+        base = "/".join(client.get(simulated_arrival_path("sim-007", SECRET)).headers["Location"].split("/")[:3])
+        qualify_directly(app, "sim-007", platform="simulated")
+        path, html = claim(client, base, "describe")
+        client.post(path, data=route_form(html))
+        out = tmp_path / "x"
+        app.test_cli_runner().invoke(args=["export", "--out", str(out)])
+        rec = json.loads((out / "descriptions.jsonl").read_text())
+        assert rec["source"] == "simulated" and rec["platform"] == "simulated"
+    finally:
+        app.extensions["t2n_db"]["engine"].dispose()
 
 
 def test_a_double_clicked_ranking_answer_stores_once_and_takes_one_next_pair(sapp):

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import socket
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
 from urllib.parse import parse_qs
 
 import pytest
@@ -15,16 +13,7 @@ import pytest
 from core import io as _io
 from pipeline import config, curate
 from pipeline._spell import SymSpellCorrector, apply_edits, clean_text, make_corrector, protected_vocabulary
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _synth():
-    spec = importlib.util.spec_from_file_location("bench_export", ROOT / "bench" / "export.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
+from pipeline.synthetic import synthesize_region, write_region_config
 
 PROTECTED = protected_vocabulary(["Mannerheimintie", "Starbucks", "Kiasma", "Fazer Café"])
 
@@ -287,9 +276,8 @@ def region(tmp_path, monkeypatch):
     monkeypatch.setattr(config, "DATA_DIR", tmp_path)
     monkeypatch.setattr(config, "REGIONS_DIR", tmp_path / "regions")
     monkeypatch.delenv("LANGUAGETOOL_URL", raising=False)
-    synth = _synth()
-    synth.write_region_config(tmp_path / "regions", "synth", "[curate]\ncorrector = \"offline\"\n")
-    synth.synthesize_region(tmp_path / "synth", n_routes=6, grid=(12, 12), route_nodes=(12, 16), write_images=False)
+    write_region_config(tmp_path / "regions", "synth", "[curate]\ncorrector = \"offline\"\n")
+    synthesize_region(tmp_path / "synth", n_routes=6, grid=(12, 12), route_nodes=(12, 16), write_images=False)
     return tmp_path / "synth"
 
 

@@ -35,9 +35,18 @@ from urllib.parse import urlencode
 
 import pytest
 import sqlalchemy as sa
-
-from app_conftest_helpers import (DB_PARAMS, PASSWORD, REGION, SECRET, db_url_for, invite_token, make_app,
-                                  qualify_directly, route_form, shared_region_data)
+from app_conftest_helpers import (
+    DB_PARAMS,
+    PASSWORD,
+    REGION,
+    SECRET,
+    db_url_for,
+    invite_token,
+    make_app,
+    qualify_directly,
+    route_form,
+    shared_region_data,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -228,8 +237,9 @@ def test_gunicorn_logger_redacts_the_error_log_too(caplog, gunicorn_conf):
 
 # -- health --------------------------------------------------------------------------------
 def test_health_is_ready_only_at_the_schema_head(tmp_path):
-    from annotation_ui import create_app, db
     from app_conftest_helpers import app_config
+
+    from annotation_ui import create_app, db
 
     cfg = app_config(tmp_path, f"sqlite:///{tmp_path / 'fresh.db'}", AUTO_MIGRATE=False)
     app = create_app(cfg)

@@ -2,36 +2,21 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navigation import env
-from pipeline import export
 from core.errors import ConfigError
+from navigation import env
 from navigation.release import load_release
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _make_region():
-    spec = importlib.util.spec_from_file_location("test_export_helpers", ROOT / "tests" / "test_export.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.make_region
 
 
 @pytest.fixture(scope="module")
-def rel(tmp_path_factory):
-    region = _make_region()(tmp_path_factory.mktemp("r") / "synth", n_routes=6)
-    out = region / "release" / "v1"
-    export.export_release(region, out, region="synth", progress=False)
-    return load_release(out)
+def rel(synthetic_release):
+    """The session's synthetic release (tests/conftest.py), opened."""
+    return load_release(synthetic_release)
 
 
 def star(bearings: list[float]) -> env.Graph:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -14,29 +13,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core import io as _io
-from navigation import env, evaluate
-from pipeline import export
-from pipeline.__main__ import main
 from core.errors import InputFileError
+from navigation import env, evaluate
 from navigation.release import load_release
+from pipeline.__main__ import main
 
 ROOT = Path(__file__).resolve().parent.parent
 EARTH_RADIUS_M = 6_371_008.8
 
 
-def _make_region():
-    spec = importlib.util.spec_from_file_location("test_export_helpers", ROOT / "tests" / "test_export.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.make_region
-
-
 @pytest.fixture(scope="module")
-def rel(tmp_path_factory):
-    region = _make_region()(tmp_path_factory.mktemp("r") / "synth", n_routes=6)
-    out = region / "release" / "v1"
-    export.export_release(region, out, region="synth", progress=False)
-    return load_release(out)
+def rel(synthetic_release):
+    """The session's synthetic release (tests/conftest.py), opened."""
+    return load_release(synthetic_release)
 
 
 def meridian(n: int, step_m: float) -> env.Graph:
@@ -483,7 +472,6 @@ def test_the_docs_examples_have_the_shapes_a_release_writes(rel, tmp_path):
     import re
 
     from annotation_ui.importer import new_id
-
     from pipeline._touchdown import panoid_nodes
 
     doc = (ROOT / "docs" / "EVALUATION.md").read_text(encoding="utf-8")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 from pathlib import Path
 
@@ -12,45 +11,24 @@ import pytest
 from jsonschema import Draft202012Validator
 
 from core import io as _io
-from pipeline import config, curate, export
 from core.errors import EmptyRegionError, InputFileError
-from pipeline._spell import SymSpellCorrector, protected_vocabulary
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _synth():
-    spec = importlib.util.spec_from_file_location("bench_export", ROOT / "bench" / "export.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def make_region(region_dir: Path, *, n_routes=10, review="approved", provider="render", write_images=True, seed=0):
-    """Generate a small region and curate its descriptions (offline corrector)."""
-    _synth().synthesize_region(region_dir, n_routes=n_routes, seed=seed, grid=(14, 14), route_nodes=(14, 20),
-                               write_images=write_images, provider=provider, review=review)
-    streets, names = curate.region_names(region_dir / "graph")
-    prot = protected_vocabulary(names)
-    recs = _io.read_jsonl(region_dir / "crowd" / "descriptions.jsonl")
-    cur = curate.curate_descriptions(recs, streets=streets, protected=prot, corrector=SymSpellCorrector(prot), progress=False)
-    _io.write_jsonl(region_dir / "curated" / "descriptions.jsonl", cur)
-    return region_dir
+from pipeline import config, export
+from pipeline.synthetic import synthesize_curated_region as make_region
+from pipeline.synthetic import write_region_config
 
 
 @pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    region = make_region(tmp_path_factory.mktemp("region") / "synth")
-    out = region / "release" / "v1"
-    summary = export.export_release(region, out, region="synth", version="v1", progress=False)
-    return out, summary, region
+def release(synthetic_export):
+    """The session's synthetic release (tests/conftest.py): (folder, summary, region)."""
+    return synthetic_export
 
 
 REQUIRED = ["schema.json", "routes/train.jsonl", "routes/val.jsonl", "routes/test.jsonl", "touchdown/train.jsonl",
             "touchdown/dev.jsonl", "touchdown/test.jsonl", "touchdown/train.json", "touchdown/dev.json",
             "touchdown/test.json", "graph/nodes.txt", "graph/links.txt", "graph/nodes_precise.csv",
             "graph/links_precise.csv", "graph/nodes.parquet",
-            "graph/edges.parquet", "graph/pois.parquet", "graph/buildings.parquet", "stats.json", "STATS.md", "croissant.json", "checksums.sha256",
+            "graph/edges.parquet", "graph/pois.parquet", "graph/buildings.parquet", "stats.json", "STATS.md",
+            "croissant.json", "checksums.sha256",
             "DATASHEET.md", "manifest.json", "figures/length_landmark.png", "figures/length_directional.png",
             "figures/length_navigational.png", "parquet/train.parquet", "levels/1/train.jsonl", "levels/all.json",
             "panos/index.parquet"]
@@ -192,7 +170,8 @@ def test_stats_reproduce_table1(release):
 def test_datasheet_sections_and_simulated_share(release):
     out, _, _ = release
     ds = (out / "DATASHEET.md").read_text()
-    for section in ("## Motivation", "## Composition", "## Collection process", "## Uses", "## Distribution and licences"):
+    for section in ("## Motivation", "## Composition", "## Collection process", "## Uses",
+                    "## Distribution and licences"):
         assert section in ds
     assert "Share of simulated records: 10 of 10 (100.0 %)" in ds
     assert "Open Database License (ODbL)" in ds and "**Pay.**" in ds and "Median time per route description" in ds
@@ -222,7 +201,8 @@ def test_follow_task_human_row_reaches_stats_and_datasheet(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert "crowd/follows_summary.json" in manifest["inputs"]
     (region / "crowd" / "follows_summary.json").write_text("{not json")
-    with pytest.raises(InputFileError, match=r"follows_summary.json' is not readable JSON .*; export the crowd data again"):
+    with pytest.raises(InputFileError,
+                       match=r"follows_summary.json' is not readable JSON .*; export the crowd data again"):
         export.export_release(region, region / "release" / "v2", region="f", version="v2", progress=False)
     assert not (region / "release" / "v2").exists()
 
@@ -293,7 +273,9 @@ def test_unreviewed_and_rejected_are_refused_and_counted(tmp_path):
 
 def test_nothing_to_release_is_one_clear_error(tmp_path):
     region = make_region(tmp_path / "n", n_routes=3, review="pending", write_images=False)
-    with pytest.raises(EmptyRegionError, match=r"all 3 descriptions were left out \(not reviewed \(pending; use --allow-unreviewed\): 3\)"):
+    with pytest.raises(EmptyRegionError,
+                       match=r"all 3 descriptions were left out "
+                             r"\(not reviewed \(pending; use --allow-unreviewed\): 3\)"):
         export.export_release(region, region / "release" / "v1", region="n", progress=False)
 
 
@@ -315,7 +297,7 @@ def test_export_stage_cli(tmp_path, monkeypatch, caplog, capsys):
 
     monkeypatch.setattr(config, "DATA_DIR", tmp_path)
     monkeypatch.setattr(config, "REGIONS_DIR", tmp_path / "regions")
-    _synth().write_region_config(tmp_path / "regions", "cli", '[export]\nversion = "v2"\n')
+    write_region_config(tmp_path / "regions", "cli", '[export]\nversion = "v2"\n')
     caplog.set_level("INFO")
     assert main(["-q", "export", "--region", "cli"]) == 2
     assert "lacks 'graph/nodes.parquet' (run `python -m pipeline graph`)" in capsys.readouterr().err
@@ -486,7 +468,7 @@ def test_release_url_comes_from_the_flag_or_the_region_config(tmp_path, monkeypa
 
     monkeypatch.setattr(config, "DATA_DIR", tmp_path)
     monkeypatch.setattr(config, "REGIONS_DIR", tmp_path / "regions")
-    _synth().write_region_config(tmp_path / "regions", "u", '[release]\nurl = "https://example.org/talk2nav/u"\n')
+    write_region_config(tmp_path / "regions", "u", '[release]\nurl = "https://example.org/talk2nav/u"\n')
     make_region(tmp_path / "u", n_routes=3, write_images=False)
     assert main(["-q", "export", "--region", "u", "--no-images", "--url", "example.org/x"]) == 2
     assert "--url must be an absolute http(s) URL" in capsys.readouterr().err
@@ -494,7 +476,7 @@ def test_release_url_comes_from_the_flag_or_the_region_config(tmp_path, monkeypa
     out = tmp_path / "u" / "release" / "v1"
     assert json.loads((out / "croissant.json").read_text())["url"] == "https://example.org/talk2nav/u"
     assert "<https://example.org/talk2nav/u>" in (out / "README.md").read_text()
-    _synth().write_region_config(tmp_path / "regions", "u", '[release]\nurl = "ftp://example.org/u"\n')
+    write_region_config(tmp_path / "regions", "u", '[release]\nurl = "ftp://example.org/u"\n')
     assert main(["-q", "export", "--region", "u", "--no-images", "--version", "v2"]) == 2
     err = capsys.readouterr().err
     assert "[release] url must be an absolute http(s) URL" in err and "u.toml" in err

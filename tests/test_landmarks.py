@@ -13,9 +13,9 @@ import pandas as pd
 import pytest
 from PIL import Image
 
+from core.geo import LocalProjection, haversine_m
 from pipeline import landmarks
 from pipeline.__main__ import main
-from core.geo import LocalProjection, haversine_m
 from pipeline.landmarks import (
     LandmarksConfig,
     distance_to_intersection_ahead,
@@ -344,10 +344,10 @@ def test_missing_graph(city, capsys):
 
 
 def test_help_is_light():
-    # the stage module must not pull in numba, matplotlib or the solvers at import
+    # the stage's CLI module (what --help imports) must not pull in numba, matplotlib or the solvers
     import subprocess
 
-    code = ("import sys, pipeline.landmarks; "
+    code = ("import sys, pipeline.cli.landmarks; "
             "print(any(m in sys.modules for m in ('numba', 'matplotlib', 'pipeline._select')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
@@ -363,6 +363,7 @@ def test_greedy_stuck_is_its_own_skip_reason():
     is_int = np.zeros(9, dtype=bool)
     greedy = LandmarksConfig(min_gap_m=100.0, solver="greedy")
     got = select_landmarks("r", list(range(9)), pano_ids, cum, is_int, score_of, greedy)
-    assert got == landmarks.Skip("r", "greedy_stuck", "greedy found no admissible third landmark; the exact solver would")
+    assert got == landmarks.Skip("r", "greedy_stuck",
+                                 "greedy found no admissible third landmark; the exact solver would")
     exact = select_landmarks("r", list(range(9)), pano_ids, cum, is_int, score_of, LandmarksConfig(min_gap_m=100.0))
     assert exact["landmarks"] == [2, 4, 6] and exact["gaps_m"] == [100.0] * 4

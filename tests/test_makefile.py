@@ -145,14 +145,14 @@ def test_code_edits_rerun_exactly_the_stages_that_run_that_code(proj):
     touch(proj / "pipeline" / "export.py")
     assert up_to_date(proj, "curate")
     assert not up_to_date(proj, "export")
-    touch(proj / "pipeline" / "_io.py")  # routes imports it through graph.py, not directly
+    touch(proj / "core" / "io.py")  # the shared I/O module (pipeline/_io.py before core/), which both run
     assert not up_to_date(proj, "graph")
     assert not up_to_date(proj, "routes")
 
 
 def test_the_stage_dependency_lists_are_complete_and_specific():
     routes = _deps.closure("pipeline.routes")
-    assert {"pipeline/routes.py", "pipeline/graph.py", "pipeline/_io.py", "pipeline/config.py",
+    assert {"pipeline/routes.py", "pipeline/graph.py", "core/io.py", "pipeline/config.py",
             "pipeline/__init__.py"} <= set(routes)
     panos = _deps.closure("pipeline.panoramas.stage")
     assert "pipeline/panoramas/render.py" in panos  # a provider imported inside a function
@@ -164,3 +164,14 @@ def test_the_stage_dependency_lists_are_complete_and_specific():
         assert any(p.startswith("navigation/") for p in export)
         assert any(p.startswith("navigation/") for p in _deps.closure("navigation.evaluate"))
     assert all((ROOT / p).is_file() for p in routes + panos + export + app)
+
+
+def test_a_stage_cli_module_brings_its_implementation():
+    # The Makefile names each stage's CLI module; its run() imports the implementation inside the function.
+    stages = {"osm": "pipeline/osm.py", "graph": "pipeline/graph.py", "routes": "pipeline/routes.py",
+              "panos": "pipeline/panoramas/stage.py", "landmarks": "pipeline/landmarks.py",
+              "curate": "pipeline/curate.py"}
+    for stage, impl in stages.items():
+        files = _deps.closure(f"pipeline.cli.{stage}")
+        assert {impl, f"pipeline/cli/{stage}.py", "pipeline/cli/__init__.py"} <= set(files)
+    assert "pipeline/panoramas/render.py" in _deps.closure("pipeline.cli.panos")

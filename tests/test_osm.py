@@ -9,11 +9,10 @@ import subprocess
 import sys
 
 import pytest
+from _paths import ROOT, shared_file
 
 from core.errors import EmptyRegionError, InputFileError
 from pipeline.osm import load_osm, parse_height_m, parse_levels
-
-from _paths import ROOT, shared_file
 
 
 def test_bundled_helsinki_pbf_needs_no_download(helsinki_pbf):

@@ -15,9 +15,9 @@ from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
+from core.errors import ConfigError, EmptyRegionError, OverpassError
 from pipeline import config as config_mod
 from pipeline import overpass
-from core.errors import ConfigError, EmptyRegionError, OverpassError
 from pipeline.config import RegionConfig, SourceConfig
 
 try:  # tests/ as a package, or tests/ on sys.path (pytest's default rootdir-less import)
@@ -46,7 +46,8 @@ def tiny_doc(way_id: int = 10, lat0: float = 60.165, tags: dict | None = None) -
         "generator": "Overpass API",
         "osm3s": {"timestamp_osm_base": "2024-01-01T00:00:00Z", "copyright": "ODbL"},
         "elements": [
-            {"type": "way", "id": way_id, "nodes": [1, 2], "tags": tags or {"highway": "residential", "name": "Testikatu"}},
+            {"type": "way", "id": way_id, "nodes": [1, 2],
+             "tags": tags or {"highway": "residential", "name": "Testikatu"}},
             {"type": "node", "id": 1, "lat": lat0, "lon": 24.94},
             {"type": "node", "id": 2, "lat": lat0 + 0.001, "lon": 24.941},
         ],

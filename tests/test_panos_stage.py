@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from _fake_streetview import FakePano, FakeStreetView, jpeg
 from PIL import Image
 
-from _fake_streetview import FakePano, FakeStreetView, jpeg
 from core.errors import EmptyRegionError, Talk2NavError
 from pipeline.panoramas import stage
 from pipeline.panoramas.base import OutputWriteError, PanosConfig, validate_config
@@ -51,7 +51,8 @@ def make_inputs(tmp_path: Path, n_routes=2, per_route=5, gap_routes=()):
 
 
 def expected_ids(routes, provider="google", skip=()):
-    return {stage.pano_id_for(provider, n, stage.heading_key(h)) for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"]) if n not in skip}
+    return {stage.pano_id_for(provider, n, stage.heading_key(h))
+            for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"]) if n not in skip}
 
 
 def world_for(nodes, skip=()):
@@ -74,7 +75,8 @@ def ang(a, b) -> float:
 
 def region_toml(tmp_path: Path, srv: FakeStreetView, **extra) -> Path:
     settings = srv.panos_settings(
-        provider="google", width=256, height=128, view_size=48, backoff_base_s=0.01, backoff_max_s=0.05, rate_per_s=-1, **extra
+        provider="google", width=256, height=128, view_size=48, backoff_base_s=0.01, backoff_max_s=0.05, rate_per_s=-1,
+        **extra
     )
     lines = ["[region]", 'name = "fake"', "", "[panos]"]
     for k, v in settings.items():
@@ -106,7 +108,8 @@ def check_outputs(out: Path, expected_ids: set[str]) -> pd.DataFrame:
             with Image.open(out / rel) as im:
                 im.load()
             files.add(rel)
-    on_disk = {str(p.relative_to(out)) for p in (out / "images").rglob("*") if p.is_file()} if (out / "images").exists() else set()
+    images = out / "images"
+    on_disk = {str(p.relative_to(out)) for p in images.rglob("*") if p.is_file()} if images.exists() else set()
     assert on_disk == files
     assert not (out / ".tmp").exists()
     return df
@@ -119,15 +122,17 @@ def test_google_end_to_end_index_views_sequences_and_resume(tmp_path, monkeypatc
     graph, routes_path, nodes, routes = make_inputs(tmp_path)
     with FakeStreetView(world_for(nodes, skip={3})) as srv:
         out = tmp_path / "panos"
-        r = cli("--region", region_toml(tmp_path, srv), "--graph", graph, "--routes", routes_path, "--out", out, "--workers", 4,
-                env={"GOOGLE_MAPS_API_KEY": srv.api_key})
+        r = cli("--region", region_toml(tmp_path, srv), "--graph", graph, "--routes", routes_path, "--out", out,
+                "--workers", 4, env={"GOOGLE_MAPS_API_KEY": srv.api_key})
         assert r.returncode == 0, r.stderr
         assert "found, 1 missing, 0 failed" in r.stderr  # the summary line
-        expected = {stage.pano_id_for("google", n, stage.heading_key(h)) for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"]) if n != 3}
+        expected = {stage.pano_id_for("google", n, stage.heading_key(h))
+                    for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"]) if n != 3}
         df = check_outputs(out, expected)
         assert len(df) == 11  # 10 nodes, one missing, node 0 and 1 twice
         row = df.set_index("pano_id").loc["google-0-h180"]
-        assert (row.source_pano_id, row.provider, row.north_offset_deg, row.capture_date) == ("G0", "google", 0.0, "2021-06")
+        assert (row.source_pano_id, row.provider, row.north_offset_deg, row.capture_date) == (
+            "G0", "google", 0.0, "2021-06")
         assert row.license.startswith("Google Maps Platform Terms") and row.attribution == "© Google"
         assert 2.0 < row.distance_m < 4.0 and row.pano_lat != row.lat
         # Re-centred: the panorama's centre column and the front view face the route heading,
@@ -166,7 +171,8 @@ def test_google_end_to_end_index_views_sequences_and_resume(tmp_path, monkeypatc
         assert sum(srv.counts.values()) == n_before
         summary = json.loads((out / "summary.json").read_text())
         assert (summary["found"], summary["missing"], summary["images"], summary["provider"]) == (9, 1, 11, "google")
-        pd.testing.assert_frame_equal(pd.read_parquet(out / "index.parquet").sort_values("pano_id").reset_index(drop=True), before)
+        pd.testing.assert_frame_equal(
+            pd.read_parquet(out / "index.parquet").sort_values("pano_id").reset_index(drop=True), before)
         # A deleted view, or a panorama cut short (a power cut), is noticed and only those nodes are made again.
         (out / before.loc[0, "view_rear"]).unlink()
         with open(out / before.loc[1, "path"], "r+b") as fh:
@@ -200,11 +206,13 @@ def test_region_with_no_imagery_is_an_error_after_writing_missing(tmp_path, monk
     graph, routes_path, nodes, routes = make_inputs(tmp_path, n_routes=1, per_route=3)
     with FakeStreetView([]) as srv:
         monkeypatch.setenv("GOOGLE_MAPS_API_KEY", srv.api_key)
-        cfg = PanosConfig(**srv.panos_settings(provider="google", width=64, height=32, view_size=16, backoff_base_s=0.01))
+        cfg = PanosConfig(**srv.panos_settings(provider="google", width=64, height=32, view_size=16,
+                                               backoff_base_s=0.01))
         jobs = stage.jobs_from_routes(routes, {n["node_id"]: (n["lat"], n["lon"]) for n in nodes})
         summary = stage.fetch_panoramas(jobs, routes, cfg, out_dir=tmp_path / "out")
         assert (summary["found"], summary["missing"], summary["failed"]) == (0, 3, 0)
-        with pytest.raises(EmptyRegionError, match=r"^None of the 3 route nodes has google imagery within 50 m; every node is listed in"):
+        with pytest.raises(EmptyRegionError,
+                           match=r"^None of the 3 route nodes has google imagery within 50 m; every node is listed in"):
             stage.check_outcome(summary, cfg, tmp_path / "out")
         missing = [json.loads(x) for x in (tmp_path / "out" / "missing.jsonl").read_text().splitlines()]
         assert {m["node_id"] for m in missing} == {0, 1, 2} and {m["status"] for m in missing} == {"missing"}
@@ -216,7 +224,8 @@ def test_disk_full_is_a_clear_error_and_leaves_no_half_file(tmp_path, monkeypatc
     graph, routes_path, nodes, routes = make_inputs(tmp_path, n_routes=1, per_route=4)
     with FakeStreetView(world_for(nodes)) as srv:
         monkeypatch.setenv("GOOGLE_MAPS_API_KEY", srv.api_key)
-        cfg = PanosConfig(**srv.panos_settings(provider="google", width=64, height=32, view_size=16, workers=1, backoff_base_s=0.01))
+        cfg = PanosConfig(**srv.panos_settings(provider="google", width=64, height=32, view_size=16, workers=1,
+                                               backoff_base_s=0.01))
         jobs = stage.jobs_from_routes(routes, {n["node_id"]: (n["lat"], n["lon"]) for n in nodes})
         calls = {"n": 0}
         real = stage._write_bytes
@@ -247,12 +256,14 @@ def test_disk_full_is_a_clear_error_and_leaves_no_half_file(tmp_path, monkeypatc
         monkeypatch.setattr(stage, "_write_bytes", real)
         summary = stage.fetch_panoramas(jobs, routes, cfg, out_dir=out)
         assert summary["found"] == 4 and summary["reused"] == 2
-        check_outputs(out, {stage.pano_id_for("google", n, stage.heading_key(h)) for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"])})
+        check_outputs(out, {stage.pano_id_for("google", n, stage.heading_key(h))
+                            for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"])})
 
 
 def test_sigkill_at_random_points_loses_and_duplicates_nothing(tmp_path):
     graph, routes_path, nodes, routes = make_inputs(tmp_path, n_routes=3, per_route=12)
-    expected = {stage.pano_id_for("google", n, stage.heading_key(h)) for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"])}
+    expected = {stage.pano_id_for("google", n, stage.heading_key(h))
+                for rt in routes for n, h in zip(rt["nodes"], rt["headings_deg"])}
     rng = random.Random(7)
     with FakeStreetView(world_for(nodes), latency_s=0.02) as srv:
         toml = region_toml(tmp_path, srv)
@@ -306,13 +317,16 @@ def test_folder_provider_end_to_end_with_a_bad_image(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "1 found, 1 missing, 1 failed" in r.stderr
     missing = {m["node_id"]: m for m in map(json.loads, (out / "missing.jsonl").read_text().splitlines())}
-    assert missing[2]["status"] == "failed" and "is 200 x 64, not a 2:1 equirectangular panorama" in missing[2]["reason"]
+    assert missing[2]["status"] == "failed"
+    assert "is 200 x 64, not a 2:1 equirectangular panorama" in missing[2]["reason"]
     assert missing[1]["status"] == "missing"
-    df = check_outputs(out, {stage.pano_id_for("folder", 0, stage.heading_key(routes[0]["headings_deg"][0])), "folder-0-h180"})
+    df = check_outputs(out, {stage.pano_id_for("folder", 0, stage.heading_key(routes[0]["headings_deg"][0])),
+                             "folder-0-h180"})
     assert df.loc[0, "source_pano_id"] == "a.jpg" and df.loc[0, "north_offset_deg"] == 10.0
     # A CSV with a bad row stops before any work, naming the file and the row.
     (folder / "index.csv").write_text("file,lat,lon,heading\na.jpg,1,2,3\na.jpg,x,2,3\n")
-    r = cli("--provider", "folder", "--folder", folder, "--graph", graph, "--routes", routes_path, "--out", tmp_path / "o2")
+    r = cli("--provider", "folder", "--folder", folder, "--graph", graph, "--routes", routes_path,
+            "--out", tmp_path / "o2")
     assert r.returncode == 2
     assert r.stderr.strip() == f"error: {str(folder / 'index.csv')!r} has bad rows: row 3: lat 'x' is not a number."
 
@@ -341,7 +355,8 @@ def test_provider_comes_from_the_environment_and_region_configs_parse(tmp_path):
         validate_config(cfg, where=str(toml))
     graph, routes_path, _, _ = make_inputs(tmp_path, n_routes=1, per_route=2)
     r = cli("--graph", graph, "--routes", routes_path, "--out", tmp_path / "o", env={"PROVIDER": "bogus"})
-    assert r.returncode == 2 and r.stderr.strip() == "error: $PROVIDER is 'bogus'; pick one of render, google, mapillary, folder."
+    assert r.returncode == 2
+    assert r.stderr.strip() == "error: $PROVIDER is 'bogus'; pick one of render, google, mapillary, folder."
     r = cli("--graph", graph, "--routes", routes_path, "--out", tmp_path / "o", env={"PROVIDER": "mapillary"})
     assert r.returncode == 2 and r.stderr.startswith("error: MAPILLARY_TOKEN is not set")
 
@@ -349,7 +364,8 @@ def test_provider_comes_from_the_environment_and_region_configs_parse(tmp_path):
 def test_routes_from_another_graph_are_rejected(tmp_path):
     graph, routes_path, _, _ = make_inputs(tmp_path, n_routes=1, per_route=2)
     routes_path.write_text(json.dumps({"route_id": "r", "nodes": [0, 99], "headings_deg": [0, 0]}) + "\n")
-    r = cli("--graph", graph, "--routes", routes_path, "--out", tmp_path / "o", "--provider", "folder", "--folder", tmp_path)
+    r = cli("--graph", graph, "--routes", routes_path, "--out", tmp_path / "o", "--provider", "folder",
+            "--folder", tmp_path)
     assert r.returncode == 2 and "route nodes are not in the graph (first: node 99 of route 'r')" in r.stderr
 
 
@@ -357,7 +373,8 @@ def test_mapillary_through_the_stage_keeps_attribution(tmp_path, monkeypatch):
     graph, routes_path, nodes, routes = make_inputs(tmp_path, n_routes=1, per_route=3)
     with FakeStreetView(world_for(nodes)) as srv:
         monkeypatch.setenv("MAPILLARY_TOKEN", srv.mapillary_token)
-        cfg = PanosConfig(**srv.panos_settings(provider="mapillary", width=128, height=64, view_size=16, backoff_base_s=0.01))
+        cfg = PanosConfig(**srv.panos_settings(provider="mapillary", width=128, height=64, view_size=16,
+                                               backoff_base_s=0.01))
         jobs = stage.jobs_from_routes(routes, {n["node_id"]: (n["lat"], n["lon"]) for n in nodes})
         summary = stage.fetch_panoramas(jobs, routes, cfg, out_dir=tmp_path / "out")
         assert summary["found"] == 3
@@ -375,14 +392,16 @@ def test_render_provider_runs_on_a_process_pool(tmp_path):
     lat0, lon0 = nodes[0]["lat"], nodes[0]["lon"]
     b = Polygon([(lon0 + 1e-4, lat0), (lon0 + 2e-4, lat0), (lon0 + 2e-4, lat0 + 1e-4), (lon0 + 1e-4, lat0 + 1e-4)])
     gpd = geopandas
-    gpd.GeoDataFrame({"osm_id": [1], "height_m": [12.0], "height_source": ["default"], "levels": [None], "colour": [None],
-                      "name": [None], "building": ["yes"]}, geometry=[b], crs="EPSG:4326").to_parquet(graph / "buildings.parquet")
+    gpd.GeoDataFrame({"osm_id": [1], "height_m": [12.0], "height_source": ["default"], "levels": [None],
+                      "colour": [None], "name": [None], "building": ["yes"]},
+                     geometry=[b], crs="EPSG:4326").to_parquet(graph / "buildings.parquet")
     gpd.GeoDataFrame({"osm_id": [2], "category": ["shop"], "kind": ["cafe"], "name": ["Kahvila"], "brand": [None]},
                      geometry=[Point(lon0 + 1e-4, lat0 + 5e-5)], crs="EPSG:4326").to_parquet(graph / "pois.parquet")
-    gpd.GeoDataFrame({"osm_id": [3]}, geometry=[Point(lon0 - 1e-4, lat0)], crs="EPSG:4326").to_parquet(graph / "trees.parquet")
+    gpd.GeoDataFrame({"osm_id": [3]}, geometry=[Point(lon0 - 1e-4, lat0)],
+                     crs="EPSG:4326").to_parquet(graph / "trees.parquet")
     out = tmp_path / "out"
-    r = cli("--provider", "render", "--graph", graph, "--routes", routes_path, "--out", out, "--workers", 2, "--width", 256,
-            "--view-size", 32)
+    r = cli("--provider", "render", "--graph", graph, "--routes", routes_path, "--out", out, "--workers", 2,
+            "--width", 256, "--view-size", 32)
     assert r.returncode == 0, r.stderr
     df = check_outputs(out, expected_ids(routes, "render"))
     assert set(df["provider"]) == {"render"} and set(df["license"]) == {df["license"].iloc[0]}
@@ -408,7 +427,8 @@ def test_journal_drops_a_line_cut_by_a_kill_and_compacts_repeats(tmp_path, monke
     cfg = PanosConfig(provider="folder", folder=str(tmp_path))
     fp = stage.settings_fingerprint(cfg)
     j2 = stage.Journal(out / "journal.jsonl")
-    j2.append([{"kind": "node", "fp": fp, "node_id": k % 2, "status": "missing", "reason": "none"} for k in range(1500)])
+    j2.append([{"kind": "node", "fp": fp, "node_id": k % 2, "status": "missing", "reason": "none"}
+               for k in range(1500)])
     j2.close()
     jobs = stage.jobs_from_routes(routes, {n["node_id"]: (n["lat"], n["lon"]) for n in nodes})
     summary = stage.fetch_panoramas(jobs, routes, cfg, out_dir=out, provider=object())

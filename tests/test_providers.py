@@ -7,14 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _fake_streetview import FakePano, FakeStreetView, jpeg, world_equirect
 from PIL import Image
 
-from _fake_streetview import FakePano, FakeStreetView, jpeg, world_equirect
 from core.errors import ConfigError, InputFileError, ProviderError
 from pipeline.panoramas._http import HttpClient, HttpFailure, HttpSettings, RateLimiter, RawCache, scrub
-from pipeline.panoramas.base import PanoRequest, PanosConfig, get_provider, validate_config
+from pipeline.panoramas.base import PanoRequest, PanosConfig, validate_config
 from pipeline.panoramas.google import GoogleProvider, choose_zoom, cube_to_equirect
 from pipeline.panoramas.mapillary import MapillaryProvider
+from pipeline.panoramas.registry import get_provider
 
 LAT, LON = 60.1700, 24.9400
 D = 1e-4  # about 11 m north
@@ -251,6 +252,7 @@ def test_google_static_mode_forced_and_tiles_mode_refusal_is_an_error(env):
 
 def test_cube_to_equirect_inverts_perspective_views():
     from _fake_streetview import world_perspective
+
     from pipeline.panoramas.google import CUBE_FACES
 
     faces = {(h, p): world_perspective(96, 96, h, p, 90.0) for h, p in CUBE_FACES}

@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from ranking._errors import BackboneUnavailableError, CheckpointError
-from ranking.model import (RankerConfig, SiameseRanker, build_model, huber_rank_loss, load_checkpoint,
-                           save_checkpoint)
+from ranking.model import RankerConfig, SiameseRanker, build_model, huber_rank_loss, load_checkpoint, save_checkpoint
 from ranking.train import TrainConfig, train_ranker
 
 TINY = RankerConfig(input_size=32, channels=(8, 16, 16, 16, 8))

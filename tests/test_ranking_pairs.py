@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.__main__ import main
 from core.geo import haversine_m
+from pipeline.__main__ import main
 from ranking._errors import TooFewImagesError
 from ranking._synthetic import make_synthetic_panos
 from ranking.pairs import CRITERIA, PairsConfig, sample_pairs

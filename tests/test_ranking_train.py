@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.__main__ import main
 from core.io import write_jsonl
+from pipeline.__main__ import main
 from ranking._errors import CheckpointError, NoJudgementsError, UnknownImagesError
 from ranking._synthetic import make_synthetic_panos
 from ranking.model import RankerConfig, load_checkpoint

@@ -2,33 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
-from navigation import env
-from pipeline import export
 from core.errors import InputFileError
+from navigation import env
 from navigation.release import NavigationDataset, RouteRecord, Segment, collate_routes, load_release
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _make_region():
-    spec = importlib.util.spec_from_file_location("test_export_helpers", ROOT / "tests" / "test_export.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.make_region
+from pipeline import export
 
 
 @pytest.fixture(scope="module")
-def rel(tmp_path_factory):
-    region = _make_region()(tmp_path_factory.mktemp("r") / "synth", n_routes=8)
-    out = region / "release" / "v1"
-    export.export_release(region, out, region="synth", progress=False)
-    return load_release(out), region
+def rel(synthetic_export):
+    """The session's synthetic release (tests/conftest.py), opened, and its region."""
+    return load_release(synthetic_export.out), synthetic_export.region
 
 
 def test_records_are_typed_and_levels_add_up(rel):
@@ -44,7 +30,8 @@ def test_records_are_typed_and_levels_add_up(rel):
     assert sub.parent_id == train[0].id and sub.level == 2 and len(sub.segments) == 2
 
 
-@pytest.mark.parametrize(("split", "level", "message"), [("dev", 4, "split must be one of"), ("train", 5, "level must be one of")])
+@pytest.mark.parametrize(("split", "level", "message"),
+                         [("dev", 4, "split must be one of"), ("train", 5, "level must be one of")])
 def test_bad_split_or_level(rel, split, level, message):
     with pytest.raises(ValueError, match=message):
         rel[0].records(split, level)

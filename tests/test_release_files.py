@@ -14,9 +14,8 @@ import pandas as pd
 import pytest
 
 from core import io as _io
-from pipeline import _gis, export
 from core.errors import InputFileError, Talk2NavError
-from test_export import make_region
+from pipeline import _gis, export
 
 GEO_LAYERS = ("nodes", "edges", "pois", "buildings", "trees")
 MAP_LAYERS = {"routes": "LineString", "landmarks": "Point", "panoramas": "Point", "pois": "Point", "nodes": "Point",
@@ -24,8 +23,9 @@ MAP_LAYERS = {"routes": "LineString", "landmarks": "Point", "panoramas": "Point"
 
 
 @pytest.fixture(scope="module")
-def region(tmp_path_factory):
-    return make_region(tmp_path_factory.mktemp("files") / "synth")
+def region(synthetic_region):
+    """The session's synthetic region (tests/conftest.py); tests copy it before changing it."""
+    return synthetic_region
 
 
 def _export(region: Path, out: Path, umask: int) -> Path:
@@ -38,8 +38,9 @@ def _export(region: Path, out: Path, umask: int) -> Path:
 
 
 @pytest.fixture(scope="module")
-def release(region):
-    return _export(region, region / "release" / "v1", 0o022)
+def release(synthetic_release):
+    """The session's synthetic release (exported under the usual umask, 0o022)."""
+    return synthetic_release
 
 
 def _records(out: Path, pattern: str) -> list[dict]:

@@ -16,11 +16,11 @@ from core.errors import InputFileError
 from core.geo import LocalProjection
 from pipeline.panoramas.base import PanoRequest
 from navigation.projection import four_views, perspective, roll_to_heading
+from pipeline.panoramas._signs import _parse_colour
 from pipeline.panoramas.render import (
     ATTRIBUTION,
     RenderProvider,
     Scene,
-    _parse_colour,
     render_panorama,
     visible_signs,
 )
@@ -327,7 +327,8 @@ def test_provider_returns_a_found_result_and_pickles_without_its_scene(tmp_path,
 
 
 def test_provider_reads_the_stage_settings_object():
-    from pipeline.panoramas.base import PanosConfig, get_provider
+    from pipeline.panoramas.base import PanosConfig
+    from pipeline.panoramas.registry import get_provider
 
     provider = get_provider("render", PanosConfig(width=256, height=128), "/nonexistent")
     assert isinstance(provider, RenderProvider) and (provider.width, provider.height) == (256, 128)
@@ -418,7 +419,7 @@ def test_helsinki_renders_look_like_streets_and_show_signs(helsinki, artifacts_d
 
 def _contact_sheet(rows, path: Path) -> None:
     """Each spot: the panorama, then its left/front/right/rear views with the signs each shows."""
-    from pipeline.panoramas.render import _font
+    from pipeline.panoramas._signs import _font
 
     font = _font(14)
     block = 512 + 256 + 2 * 22

@@ -10,8 +10,9 @@ import pandas as pd
 import pytest
 from shapely.geometry import Point, Polygon
 
-from annotation_ui import simulate
-from annotation_ui.simulate import colour_word, describe_route, metres, simulated_records
+from annotation_ui.simulated import __main__ as simulate
+from annotation_ui.simulated.describer import colour_word, describe_route, metres
+from annotation_ui.simulated.runner import simulated_records
 
 LAT0, LON0 = 60.17, 24.94
 M_LAT = 1 / 111_195.0
@@ -188,7 +189,7 @@ def live_app(tmp_path):
 
     data = tmp_path / "data"
     build_region(data, gold=False)
-    app = create_app(app_config(tmp_path, DATA_DIR=str(data), TESTING=False))
+    app = create_app(app_config(tmp_path, DATA_DIR=str(data), TESTING=False, SIMULATED_CROWD=True))
     with app.app_context():
         import_and_publish("testville", publish=True, workers=2)
     server = make_server("127.0.0.1", 0, app, threaded=True)
@@ -217,7 +218,7 @@ def _submissions(app):
 
 def test_simulated_crowd_over_http(live_app):
     from app_conftest_helpers import SECRET
-    from annotation_ui.simulate import run_simulated_crowd
+    from annotation_ui.simulated.runner import run_simulated_crowd
 
     app, base_url, data = live_app
     steps = []
@@ -246,7 +247,7 @@ def test_simulated_crowd_over_http(live_app):
 def test_simulated_worker_refuses_forged_and_sees_no_other_task(live_app):
     from app_conftest_helpers import SECRET
     from annotation_ui.platforms import make_invite_token
-    from annotation_ui.simulate import CrowdHTTPError, SimWorker
+    from annotation_ui.simulated.client import CrowdHTTPError, SimWorker
 
     _, base_url, data = live_app
     w = SimWorker(base_url, "sim-900", seed=0, fetch_media=False)

@@ -7,8 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import splits
 from core.errors import ConfigError, Talk2NavError
+from navigation import levels
+from pipeline import splits
 from pipeline.curate import assemble_instruction
 
 
@@ -83,7 +84,7 @@ def test_unseen_split_rejects_a_bad_area_kind():
 
 
 def test_windows_are_four_three_two_one():
-    w = splits.subroute_windows(4)
+    w = levels.subroute_windows(4)
     assert [k for k, _ in w].count(1) == 4 and [k for k, _ in w].count(2) == 3
     assert [k for k, _ in w].count(3) == 2 and [k for k, _ in w].count(4) == 1
 
@@ -108,8 +109,9 @@ def _record():
 
 
 def test_difficulty_subroutes_keep_their_own_segments_and_ground_truth():
-    subs = splits.difficulty_subroutes(_record())
-    assert [(s["level"], s["first_segment"]) for s in subs] == [(1, 1), (1, 2), (1, 3), (1, 4), (2, 1), (2, 2), (2, 3), (3, 1), (3, 2)]
+    subs = levels.difficulty_subroutes(_record())
+    assert [(s["level"], s["first_segment"]) for s in subs] == [(1, 1), (1, 2), (1, 3), (1, 4), (2, 1), (2, 2), (2, 3),
+                                                                 (3, 1), (3, 2)]
     s = {x["id"]: x for x in subs}
     two = s["d1/L2-2"]  # segments 2 and 3: from landmark 1 (pos 3) to landmark 3 (pos 9)
     assert two["nodes"] == list(range(103, 110)) and two["pano_ids"][0] == "p3"
@@ -133,7 +135,7 @@ _seg_text = st.sampled_from(["", "go", "turn left.", "a red church", "walk ahead
 @given(st.lists(_seg_text, min_size=4, max_size=4), st.lists(_seg_text, min_size=4, max_size=4))
 def test_sliced_instruction_equals_assembling_the_segments_alone(lms, drs):
     parent = assemble_instruction(lms, drs)
-    for k, j in splits.subroute_windows(4):
+    for k, j in levels.subroute_windows(4):
         want = assemble_instruction(lms[j - 1 : j + k - 1], drs[j - 1 : j + k - 1])
         want.pop("segments")
-        assert splits.slice_instruction(parent, j, k) == want
+        assert levels.slice_instruction(parent, j, k) == want

@@ -15,7 +15,6 @@ undirected networkx graph from every line of ``links.txt``).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import pytest
 
 from core import io as _io
 from pipeline import _touchdown, export
+from pipeline.synthetic import synthesize_curated_region as make_region
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -152,25 +152,16 @@ def orar_load_datasets(data_dir: Path, splits=("train", "dev", "test")) -> list[
 # ----------------------------------------------------------------------------- fixtures
 
 
-def _make_region():
-    spec = importlib.util.spec_from_file_location("test_export_helpers", ROOT / "tests" / "test_export.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.make_region
-
-
 @pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    region = _make_region()(tmp_path_factory.mktemp("td") / "synth", n_routes=10, write_images=False)
-    out = region / "release" / "v1"
-    export.export_release(region, out, region="synth", version="v1", progress=False)
-    return out
+def release(synthetic_release):
+    """The session's synthetic release (tests/conftest.py)."""
+    return synthetic_release
 
 
 @pytest.fixture(scope="module")
 def colliding_release(tmp_path_factory):
     """A region whose east-going links point 0.4 degrees east of the north-going link of their node."""
-    region = _make_region()(tmp_path_factory.mktemp("tdc") / "synth", n_routes=8, write_images=False, seed=3)
+    region = make_region(tmp_path_factory.mktemp("tdc") / "synth", n_routes=8, write_images=False, seed=3)
     edges = pd.read_parquet(region / "graph" / "edges.parquet")
     north = {int(a): float(b) for a, b, v in zip(edges["u"], edges["bearing_deg"], edges["v"]) if v - a > 1}
     east = (edges["v"] - edges["u"] == 1).to_numpy()

@@ -6,7 +6,9 @@ import os
 
 from alembic import context
 
+from annotation_ui.db import make_engine
 from annotation_ui.models import Base
+from annotation_ui.settings import DEFAULTS, default_database_url
 
 config = context.config
 target_metadata = Base.metadata
@@ -16,8 +18,6 @@ def _url() -> str:
     url = os.environ.get("DATABASE_URL") or config.get_main_option("sqlalchemy.url")
     if url:
         return url
-    from annotation_ui.settings import DEFAULTS, default_database_url
-
     return default_database_url(os.environ.get("DATA_DIR") or DEFAULTS["DATA_DIR"],
                                 os.environ.get("REGION") or DEFAULTS["REGION"])
 
@@ -32,8 +32,6 @@ def run_migrations_offline() -> None:
 def run_migrations_online() -> None:
     engine = config.attributes.get("engine")
     if engine is None:
-        from annotation_ui.db import make_engine
-
         engine = make_engine(_url())
     with engine.connect() as connection:
         context.configure(connection=connection, target_metadata=target_metadata, render_as_batch=True)

@@ -4,6 +4,9 @@ The app calls ``get_platform(name, settings).arrival(request.args)`` on every ta
 page and ``completion(...)`` only after the answer is stored locally. Everything a
 platform puts in the URL is untrusted: each provider checks it and raises
 ``PlatformError`` (a message for people) when it does not hold up.
+
+This module names no concrete platform: the factory that does (``get_platform``,
+``enabled_platforms``) lives in :mod:`.registry`, which imports them all.
 """
 
 from __future__ import annotations
@@ -13,14 +16,12 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Mapping
 
-PLATFORM_NAMES = ("selfhosted", "prolific", "mturk")
-
 
 @dataclass(frozen=True)
 class Arrival:
     """A checked arrival on a task page."""
 
-    platform: str  # "selfhosted" | "prolific" | "mturk"
+    platform: str  # "selfhosted" | "prolific" | "mturk" | "simulated"
     worker_id: str | None  # verified worker id; None in preview
     preview: bool  # MTurk preview: show the task, write nothing
     external_assignment_id: str | None  # MTurk assignmentId / Prolific SESSION_ID
@@ -61,6 +62,11 @@ class CrowdPlatform(ABC):
     #: How to make arrivals verifiable, for the start-up warning.
     verify_hint: str = ""
 
+    @classmethod
+    def from_settings(cls, settings: Mapping) -> "CrowdPlatform":
+        """Build the platform from the app's settings; raise ``PlatformConfigError`` when they are wrong."""
+        raise NotImplementedError
+
     @abstractmethod
     def arrival(self, args: Mapping[str, str]) -> Arrival:
         """Check the URL parameters of an arrival; raise ``PlatformError`` when they fail."""
@@ -99,62 +105,3 @@ def check_text_param(args: Mapping[str, str], key: str, pattern: re.Pattern, wha
         msg = f"This link has an invalid {what} ({key}). Please open the task again from the platform."
         raise PlatformError(msg)
     return value
-
-
-def get_platform(name: str, settings: Mapping) -> CrowdPlatform:
-    """Return the platform called ``name`` configured from ``settings`` (e.g. ``app.config``).
-
-    Settings read (all optional unless said):
-    - selfhosted: ``SECRET_KEY`` (required), ``INVITE_SALT``, ``INVITE_MAX_AGE_S``,
-      ``SELFHOSTED_THANKS_URL`` (default ``/thanks``).
-    - prolific: ``PROLIFIC_COMPLETION_CODE`` (required), ``PROLIFIC_STUDY_IDS``
-      (allowed study ids; empty = any), ``PROLIFIC_VERIFY_ARRIVAL`` (``auto``: ask
-      the API on arrival when ``PROLIFIC_TOKEN`` is set; ``check``; ``require``;
-      ``off``), ``PROLIFIC_API_BASE`` (default the public API).
-    - mturk: ``MTURK_SUBMIT_HOSTS`` (subset of the two MTurk hosts; default both).
-    """
-    key = (name or "").strip().lower()
-    if key == "selfhosted":
-        from .selfhosted import SelfHostedPlatform
-
-        return SelfHostedPlatform.from_settings(settings)
-    if key == "prolific":
-        from .prolific import ProlificPlatform
-
-        return ProlificPlatform.from_settings(settings)
-    if key == "mturk":
-        from .mturk import MTurkPlatform
-
-        return MTurkPlatform.from_settings(settings)
-    msg = f"Unknown crowd platform {name!r}; choose one of {', '.join(PLATFORM_NAMES)}."
-    raise PlatformConfigError(msg)
-
-
-def enabled_platforms(names, settings: Mapping, log) -> dict[str, CrowdPlatform]:
-    """Build the platforms named in ``names``; leave out (with a warning) those whose arrivals cannot be verified.
-
-    ``ALLOW_UNVERIFIED_ARRIVALS`` (comma-separated platform names) keeps such a
-    platform on; the start-up log then names the risk.
-    """
-    allow = settings.get("ALLOW_UNVERIFIED_ARRIVALS") or ()
-    if isinstance(allow, str):
-        allow = [a.strip().lower() for a in allow.split(",") if a.strip()]
-    bad = [a for a in allow if a not in PLATFORM_NAMES]
-    if bad:
-        msg = f"ALLOW_UNVERIFIED_ARRIVALS names unknown platforms {bad!r}; choose from {list(PLATFORM_NAMES)!r}."
-        raise PlatformConfigError(msg)
-    out: dict[str, CrowdPlatform] = {}
-    for name in names:
-        p = get_platform(name, settings)
-        if p.verifies_arrivals:
-            out[name] = p
-        elif name in allow:
-            log.warning("%s arrivals are NOT verified (ALLOW_UNVERIFIED_ARRIVALS=%s): %s Leases stay bound to the "
-                        "arrival's own session, and `python -m annotation_ui reconcile --platform %s` flags answers "
-                        "the platform does not know. %s", name, ",".join(allow), p.unverified_risk, name, p.verify_hint)
-            out[name] = p
-        else:
-            log.warning("%s is OFF although CROWD_PLATFORMS names it: its arrivals cannot be verified, and %s %s "
-                        "Or set ALLOW_UNVERIFIED_ARRIVALS=%s to take that risk.", name, p.unverified_risk[0].lower()
-                        + p.unverified_risk[1:], p.verify_hint, name)
-    return out

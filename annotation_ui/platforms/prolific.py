@@ -29,6 +29,7 @@ from urllib.parse import urlencode, urlsplit
 
 import requests
 
+from core.io import write_json
 from core.retry import retry_after_s
 
 from .base import Arrival, CrowdPlatform, PlatformConfigError, PlatformError, check_text_param
@@ -267,14 +268,16 @@ class ProlificClient:
             except requests.RequestException as e:
                 if retry_5xx and attempt <= self.max_retries:
                     wait = min(self.max_wait_s, self.backoff_s * 2 ** (attempt - 1))
-                    log.warning("Prolific %s %s failed (%s); retry %d in %.1f s", method, path, type(e).__name__, attempt, wait)
+                    log.warning("Prolific %s %s failed (%s); retry %d in %.1f s", method, path, type(e).__name__,
+                                attempt, wait)
                     self._sleep(wait)
                     continue
                 msg = f"Could not reach the Prolific API for {method} {path} ({type(e).__name__})."
                 raise ProlificAPIError(msg) from e
             status = resp.status_code
             if status == 429 and attempt <= self.max_retries:
-                wait = min(self.max_wait_s, _retry_after_s(resp.headers.get("Retry-After"), self.backoff_s * 2 ** (attempt - 1)))
+                backoff = self.backoff_s * 2 ** (attempt - 1)
+                wait = min(self.max_wait_s, _retry_after_s(resp.headers.get("Retry-After"), backoff))
                 log.warning("Prolific rate limit on %s %s; waiting %.1f s", method, path, wait)
                 self._sleep(wait)
                 continue
@@ -298,7 +301,7 @@ class ProlificClient:
                 raise ProlificAPIError(msg, status=status) from e
 
     # -- studies -----------------------------------------------------------------------
-    def create_study(
+    def create_study(  # noqa: PLR0913  (keyword-only: one per field of Prolific's study object)
         self,
         *,
         name: str,
@@ -413,16 +416,19 @@ class ProlificClient:
 
     def approve(self, submission_id: str) -> dict:
         _check_id(submission_id, "submission id")
-        return self.request("POST", f"submissions/{submission_id}/transition/", json_body={"action": "APPROVE"}, retry_5xx=True)
+        return self.request("POST", f"submissions/{submission_id}/transition/", json_body={"action": "APPROVE"},
+                            retry_5xx=True)
 
     def reject(self, submission_id: str, *, message: str, rejection_category: str) -> dict:
         """Reject a submission; Prolific requires a message of 100+ characters and a category."""
         _check_id(submission_id, "submission id")
         problems = []
         if not isinstance(message, str) or len(message.strip()) < MIN_REJECT_MESSAGE:
-            problems.append(f"the message must be at least {MIN_REJECT_MESSAGE} characters (it was {len((message or '').strip())})")
+            problems.append(f"the message must be at least {MIN_REJECT_MESSAGE} characters "
+                            f"(it was {len((message or '').strip())})")
         if rejection_category not in REJECTION_CATEGORIES:
-            problems.append(f"rejection_category {rejection_category!r} is not one of {', '.join(sorted(REJECTION_CATEGORIES))}")
+            problems.append(f"rejection_category {rejection_category!r} is not one of "
+                            f"{', '.join(sorted(REJECTION_CATEGORIES))}")
         if problems:
             msg = "Cannot reject the Prolific submission: " + "; ".join(problems) + "."
             raise PlatformConfigError(msg)
@@ -453,7 +459,8 @@ class ProlificClient:
             raise PlatformConfigError(msg)
         return self.request("POST", f"bulk-bonus-payments/{bulk_id}/pay/", retry_5xx=False)
 
-    def pay_bonuses_once(self, study_id: str, bonuses_cents: Mapping[str, int], *, key: str, ledger: str | os.PathLike) -> dict:
+    def pay_bonuses_once(self, study_id: str, bonuses_cents: Mapping[str, int], *, key: str,
+                         ledger: str | os.PathLike) -> dict:
         """Set up and pay a bulk bonus at most once per ``key``, recording each step in ``ledger``.
 
         A rerun after a crash or an error resumes: a set-up that exists is not made again,
@@ -471,7 +478,8 @@ class ProlificClient:
             return entry
         if entry and entry.get("state") == "paying":
             msg = (
-                f"The pay request for bonus {key!r} (bulk id {entry.get('bulk_id')}) was sent but its outcome is unknown; "
+                f"The pay request for bonus {key!r} (bulk id {entry.get('bulk_id')}) was sent but its outcome is "
+                "unknown; "
                 "check it in the Prolific app, then mark it in the ledger. It was not sent again."
             )
             raise ProlificAPIError(msg)
@@ -496,8 +504,6 @@ class ProlificClient:
 
 
 def _write_ledger(path: Path, book: dict) -> None:
-    from core.io import write_json
-
     write_json(path, book)
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import re
 import secrets
 from typing import Mapping
-from urllib.parse import urlencode
+from urllib.parse import parse_qs, urlencode, urlsplit
 
 from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 
@@ -71,7 +71,8 @@ def make_invite_token(worker_id: str, secret: str, *, max_age_s: int | None = No
     return _serializer(secret, salt).dumps(payload)
 
 
-def read_invite(token: str, secret: str, *, max_age_s: int | None = None, salt: str = INVITE_SALT) -> tuple[str, str | None]:
+def read_invite(token: str, secret: str, *, max_age_s: int | None = None,
+                salt: str = INVITE_SALT) -> tuple[str, str | None]:
     """Return ``(worker id, invite id)`` of a valid ``token``; raise ``PlatformError`` otherwise.
 
     The token's own maximum age wins; ``max_age_s`` is the default for tokens made without one.
@@ -104,9 +105,10 @@ def read_invite_token(token: str, secret: str, *, max_age_s: int | None = None, 
 
 
 def invite_id_of(token_or_link: str, secret: str, *, salt: str = INVITE_SALT) -> tuple[str, str] | None:
-    """Return ``(worker id, invite id)`` of an invite token or link signed with ``secret``, expired or not; else None."""
-    from urllib.parse import parse_qs, urlsplit
+    """Return ``(worker id, invite id)`` of an invite token or link signed with ``secret``, expired or not.
 
+    None when it is neither.
+    """
     token = token_or_link.strip()
     if "?" in token or token.startswith("http"):
         token = (parse_qs(urlsplit(token).query).get(TOKEN_PARAM) or [""])[0]
@@ -132,7 +134,8 @@ class SelfHostedPlatform(CrowdPlatform):
     name = "selfhosted"
     frame_ancestors = ("'self'",)
 
-    def __init__(self, secret: str, *, max_age_s: int | None = None, thanks_url: str = "/thanks", salt: str = INVITE_SALT):
+    def __init__(self, secret: str, *, max_age_s: int | None = None, thanks_url: str = "/thanks",
+                 salt: str = INVITE_SALT):
         _serializer(secret, salt)  # fail at start-up, not on the first worker
         self._secret = secret
         self._salt = salt
@@ -151,7 +154,8 @@ class SelfHostedPlatform(CrowdPlatform):
             except (TypeError, ValueError):
                 max_age = 0
             if max_age <= 0:
-                msg = (f"INVITE_MAX_AGE_S must be a positive number of seconds, got {settings.get('INVITE_MAX_AGE_S')!r}; "
+                msg = ("INVITE_MAX_AGE_S must be a positive number of seconds, got "
+                       f"{settings.get('INVITE_MAX_AGE_S')!r}; "
                        "invites always expire (to end them sooner, use revoke-invite or rotate-secret).")
                 raise PlatformConfigError(msg)
         return cls(

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
+import json
 import logging
 import os
 import random
@@ -29,7 +30,12 @@ from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
+from urllib.parse import urlsplit
 
+import requests
+import requests.utils
+
+from core.errors import ProviderError
 from core.retry import retry_after_s as _retry_after_s
 
 log = logging.getLogger(__name__)
@@ -58,8 +64,6 @@ def secret_from_env(name: str, how_to_get_one: str) -> str:
 
     The message names the variable and says how to get a value; it never shows one.
     """
-    from core.errors import ProviderError
-
     value = os.environ.get(name, "").strip()
     if not value:
         msg = f"{name} is not set; {how_to_get_one}, or use --provider render."
@@ -204,8 +208,6 @@ class Response:
     url: str  # scrubbed
 
     def json(self) -> Any:
-        import json
-
         try:
             return json.loads(self.content.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -223,7 +225,8 @@ class HttpClient:
 
     RETRY_STATUSES = frozenset({408, 425, 429, 500, 502, 503, 504})
 
-    def __init__(self, settings: HttpSettings, *, headers: dict[str, str] | None = None, secrets: Iterable[str] = (), name: str = "http"):
+    def __init__(self, settings: HttpSettings, *, headers: dict[str, str] | None = None, secrets: Iterable[str] = (),
+                 name: str = "http"):
         self.settings = settings
         self.name = name
         self.headers = {"User-Agent": settings.user_agent, **(headers or {})}
@@ -242,8 +245,6 @@ class HttpClient:
     def _session(self):
         s = getattr(self._local, "session", None)
         if s is None:
-            import requests
-
             s = requests.Session()
             s.headers.update(self.headers)
             # requests re-reads proxy, netrc and CA settings from the environment on every
@@ -256,14 +257,10 @@ class HttpClient:
 
     def _env_for(self, url: str) -> tuple[dict[str, str], bool | str]:
         """Proxies (honouring NO_PROXY) and CA bundle from the environment, cached per scheme and host."""
-        from urllib.parse import urlsplit
-
         parts = urlsplit(url)
         key = (parts.scheme, parts.netloc)
         hit = self._env_cache.get(key)
         if hit is None:
-            import requests.utils
-
             proxies = requests.utils.get_environ_proxies(f"{parts.scheme}://{parts.netloc}/")
             verify = os.environ.get("REQUESTS_CA_BUNDLE") or os.environ.get("CURL_CA_BUNDLE") or True
             hit = self._env_cache[key] = (dict(proxies), verify)
@@ -294,8 +291,6 @@ class HttpClient:
         for a body that is not whole. After the last attempt ``HttpFailure``
         carries the last reason.
         """
-        import requests
-
         st = self.settings
         label = what or f"{method} {scrub(_strip_query(url))}"
         last_reason = ""
@@ -311,13 +306,15 @@ class HttpClient:
             try:
                 proxies, verify = self._env_for(url)
                 r = self._session().request(
-                    method, url, params=params, json=json, headers=headers, timeout=st.timeout_s, proxies=proxies, verify=verify
+                    method, url, params=params, json=json, headers=headers, timeout=st.timeout_s, proxies=proxies,
+                    verify=verify,
                 )
                 content = r.content  # reads the whole body: a cut connection raises here
                 resp = Response(r.status_code, dict(r.headers), content, scrub(_strip_query(r.url)))
             except requests.Timeout:
                 last_reason, last_status = f"{label}: timed out after {st.timeout_s:g} s", None
-            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError, requests.exceptions.ContentDecodingError) as e:
+            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError,
+                    requests.exceptions.ContentDecodingError) as e:
                 last_reason, last_status = f"{label}: connection failed ({_short(e)})", None
             except requests.RequestException as e:  # invalid URL and the like: retrying will not help
                 msg = f"{label}: {_short(e)}"
@@ -357,7 +354,8 @@ class HttpClient:
 
         return self.request("GET", url, params=params, headers=headers, check=_check, what=what)
 
-    def get_image(self, url: str, *, cache: RawCache | None, cache_key: str, params=None, headers=None, what: str = "") -> bytes:
+    def get_image(self, url: str, *, cache: RawCache | None, cache_key: str, params=None, headers=None,
+                  what: str = "") -> bytes:
         """Download an image, verified whole, through the content-addressed cache.
 
         A 4xx other than 429 raises ``HttpFailure(retryable=False)`` with the status.
@@ -490,7 +488,8 @@ class RawCache:
         return data
 
 
-def _write_then_rename(path: Path, data: bytes, *, verify: Callable[[Path], Any] | None = None, fsync: bool = False) -> None:
+def _write_then_rename(path: Path, data: bytes, *, verify: Callable[[Path], Any] | None = None,
+                       fsync: bool = False) -> None:
     """Write ``data`` beside ``path`` (fsync if asked), optionally verify the temp file, then rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -512,7 +511,8 @@ def _write_then_rename(path: Path, data: bytes, *, verify: Callable[[Path], Any]
 # --------------------------------------------------------------------------- pool
 
 
-def run_bounded(executor: Executor, fn: Callable[[T], R], items: Iterable[T], *, window: int) -> Iterator[tuple[T, Future]]:
+def run_bounded(executor: Executor, fn: Callable[[T], R], items: Iterable[T], *,
+                window: int) -> Iterator[tuple[T, Future]]:
     """Submit ``fn(item)`` with at most ``window`` in flight; yield ``(item, future)`` as each finishes.
 
     Keeps memory flat for 400,000 nodes and lets the caller stop early: closing

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -159,50 +158,10 @@ def validate_config(cfg: PanosConfig, *, where: str) -> None:
     if cfg.google_mode not in {"auto", "tiles", "static"}:
         problems.append(f"google_mode must be auto, tiles or static, got {cfg.google_mode!r}")
     if not 16 <= cfg.google_static_size <= 640:
-        problems.append(f"google_static_size must be in [16, 640] (the Static API maximum), got {cfg.google_static_size!r}")
+        problems.append(f"google_static_size must be in [16, 640] (the Static API maximum), "
+                        f"got {cfg.google_static_size!r}")
     if cfg.provider == "folder" and not cfg.folder:
         problems.append("provider 'folder' needs folder = '<directory of panoramas>' (or --folder DIR)")
     if problems:
         msg = f"{where}: " + "; ".join(problems) + "."
         raise ConfigError(msg)
-
-
-def get_provider(name: str, settings: PanosConfig, graph_dir: str | Path | None = None, *, cache_dir: str | Path | None = None) -> Provider:
-    """Build the provider called ``name`` from the stage settings.
-
-    ``graph_dir`` is where the renderer finds the buildings, POIs and trees;
-    ``cache_dir`` holds the raw-download cache of the network providers
-    (``None`` turns caching off).
-    """
-    if name == "render":
-        from .render import RenderProvider
-
-        return _make_render(RenderProvider, settings, graph_dir)
-    if name == "google":
-        from .google import GoogleProvider
-
-        return GoogleProvider(settings, cache_dir=cache_dir)
-    if name == "mapillary":
-        from .mapillary import MapillaryProvider
-
-        return MapillaryProvider(settings, cache_dir=cache_dir)
-    if name == "folder":
-        from .folder import FolderProvider
-
-        return FolderProvider(settings)
-    msg = f"Unknown panorama provider {name!r}; pick one of {', '.join(PROVIDERS)}."
-    raise ConfigError(msg)
-
-
-def _make_render(cls, settings: PanosConfig, graph_dir):
-    """Construct the renderer with whichever of the stage settings its signature accepts."""
-    import inspect
-
-    if graph_dir is None:
-        msg = "The render provider needs the graph folder (--graph DIR) for buildings, POIs and trees."
-        raise ConfigError(msg)
-    params = inspect.signature(cls).parameters
-    kwargs = {k: v for k, v in {"width": settings.width, "height": settings.height}.items() if k in params}
-    if "settings" in params:
-        kwargs["settings"] = settings
-    return cls(graph_dir, **kwargs)

@@ -16,9 +16,11 @@ import math
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from core.errors import InputFileError
 from core.geo import LocalProjection, haversine_m
+
 from .base import PanoRequest, PanoResult, PanosConfig
 
 REQUIRED = ("file", "lat", "lon", "heading")
@@ -40,8 +42,6 @@ class FolderProvider:
         lon = np.array([r["lon"] for r in self.rows])
         self.proj = LocalProjection(float(lat.mean()), float(lon.mean()))
         x, y = self.proj.to_xy(lat, lon)
-        from scipy.spatial import cKDTree
-
         self.tree = cKDTree(np.column_stack([x, y]))
 
     def fetch(self, request: PanoRequest) -> PanoResult:
@@ -53,7 +53,8 @@ class FolderProvider:
         row = self.rows[int(idx)]
         d = float(haversine_m(request.lat, request.lon, row["lat"], row["lon"]))
         if d > self.cfg.radius_m:
-            return PanoResult.missing(f"no image in {str(self.csv_path)!r} within {self.cfg.radius_m:g} m (nearest {d:.0f} m)")
+            return PanoResult.missing(
+                f"no image in {str(self.csv_path)!r} within {self.cfg.radius_m:g} m (nearest {d:.0f} m)")
         path = self.folder / row["file"]
         from PIL import Image
 
@@ -86,7 +87,8 @@ class FolderProvider:
 def read_folder_csv(csv_path: Path, folder: Path) -> list[dict]:
     """Read and validate the folder CSV; raise one ``InputFileError`` listing every bad row."""
     if not csv_path.is_file():
-        msg = f"The folder provider needs {str(csv_path)!r} with columns file,lat,lon,heading[,date]; it does not exist."
+        msg = (f"The folder provider needs {str(csv_path)!r} with columns file,lat,lon,heading[,date]; "
+               "it does not exist.")
         raise InputFileError(msg)
     with open(csv_path, newline="", encoding="utf-8-sig") as fh:
         reader = csv.DictReader(fh)

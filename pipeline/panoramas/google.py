@@ -35,6 +35,7 @@ redistributed (DESIGN.md): a release keeps ids and coordinates only.
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import threading
@@ -44,7 +45,18 @@ from typing import Any
 import numpy as np
 
 from core.errors import ProviderError
-from ._http import HttpClient, HttpFailure, HttpSettings, RawCache, Retry, register_secret, scrub, secret_from_env
+
+from ._http import (
+    HttpClient,
+    HttpFailure,
+    HttpSettings,
+    RawCache,
+    Retry,
+    _body_hint,
+    register_secret,
+    scrub,
+    secret_from_env,
+)
 from .base import PanoRequest, PanoResult, PanosConfig
 
 log = logging.getLogger(__name__)
@@ -109,7 +121,8 @@ class GoogleProvider:
             return PanoResult.failed(f"Street View metadata: {e}")
         status = meta.get("status", "")
         if status in ("ZERO_RESULTS", "NOT_FOUND"):
-            return PanoResult.missing(f"no Street View panorama within {self.cfg.radius_m:g} m (metadata status {status})")
+            return PanoResult.missing(
+                f"no Street View panorama within {self.cfg.radius_m:g} m (metadata status {status})")
         if status != "OK":
             detail = meta.get("error_message", "")
             return PanoResult.failed(scrub(f"Street View metadata status {status}" + (f": {detail}" if detail else "")))
@@ -166,7 +179,8 @@ class GoogleProvider:
             if data["status"] in _RETRY_STATUSES:
                 raise Retry(f"metadata status {data['status']}")
 
-        _, data = self.http.get_json(self.cfg.google_metadata_url, params=params, check=check, what="Street View metadata")
+        _, data = self.http.get_json(self.cfg.google_metadata_url, params=params, check=check,
+                                     what="Street View metadata")
         return data
 
     # ------------------------------------------------------------------ Map Tiles
@@ -180,10 +194,9 @@ class GoogleProvider:
             url = self.cfg.google_tiles_url.rstrip("/") + "/v1/createSession"
             body = {"mapType": "streetview", "language": "en-US", "region": "US"}
             # A transient failure (5xx after every retry) fails this node only; a refusal falls back.
-            resp, _ = self.http.request("POST", url, params={"key": self._key}, json=body, what="Map Tiles createSession")
+            resp, _ = self.http.request("POST", url, params={"key": self._key}, json=body,
+                                        what="Map Tiles createSession")
             if resp.status in (401, 403) or (resp.status == 400 and b"PERMISSION_DENIED" in resp.content):
-                from ._http import _body_hint
-
                 why = f"HTTP {resp.status}{_body_hint(resp)}"
                 if self.mode == "tiles":
                     msg = (
@@ -228,8 +241,6 @@ class GoogleProvider:
             if resp.status == 404:
                 return None
             if resp.status >= 300:
-                from ._http import _body_hint
-
                 raise HttpFailure(f"{what}: HTTP {resp.status}{_body_hint(resp)}", status=resp.status, retryable=False)
             return resp.json()
         raise HttpFailure(f"{what}: refused twice", retryable=False)
@@ -253,7 +264,8 @@ class GoogleProvider:
             iw, ih = int(meta["imageWidth"]), int(meta["imageHeight"])
             tw, th = int(meta["tileWidth"]), int(meta["tileHeight"])
         except (KeyError, TypeError, ValueError) as e:
-            raise HttpFailure(f"Map Tiles metadata for {pano_id!r} lacks image or tile sizes ({e})", retryable=False) from None
+            raise HttpFailure(f"Map Tiles metadata for {pano_id!r} lacks image or tile sizes ({e})",
+                              retryable=False) from None
         z, w, h = choose_zoom(iw, ih, tw, self.cfg.width)
         nx, ny = math.ceil(w / tw), math.ceil(h / th)
         canvas = np.zeros((ny * th, nx * tw, 3), np.uint8)
@@ -370,7 +382,8 @@ def equirect_directions(width: int, height: int, centre_deg: float = 0.0) -> np.
     )
 
 
-def cube_to_equirect(faces: dict[tuple[float, float], np.ndarray], width: int, height: int, *, fov_deg: float = 90.0) -> np.ndarray:
+def cube_to_equirect(faces: dict[tuple[float, float], np.ndarray], width: int, height: int, *,
+                     fov_deg: float = 90.0) -> np.ndarray:
     """Re-project perspective views (keyed by (heading, pitch)) into a north-facing equirectangular image.
 
     Each output pixel takes the view whose axis is nearest its direction and is
@@ -415,8 +428,6 @@ def _bilinear(img: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
 
 
 def _decode_rgb(data: bytes) -> np.ndarray:
-    import io
-
     from PIL import Image
 
     with Image.open(io.BytesIO(data)) as im:

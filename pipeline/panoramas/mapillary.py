@@ -21,6 +21,7 @@ from typing import Any
 
 from core.errors import ProviderError
 from core.geo import EARTH_RADIUS_M, haversine_m
+
 from ._http import HttpClient, HttpFailure, HttpSettings, RawCache, scrub, secret_from_env
 from .base import PanoRequest, PanoResult, PanosConfig
 
@@ -66,7 +67,8 @@ class MapillaryProvider:
         panos = [im for im in images if _is_pano(im) and _point(im) is not None]
         if not panos:
             return PanoResult.missing(
-                f"no Mapillary 360 degree image within {self.cfg.radius_m:g} m ({len(images)} images in the box, none panoramic)"
+                f"no Mapillary 360 degree image within {self.cfg.radius_m:g} m "
+                f"({len(images)} images in the box, none panoramic)"
             )
         lat = [_point(im)[1] for im in panos]
         lon = [_point(im)[0] for im in panos]
@@ -74,7 +76,8 @@ class MapillaryProvider:
         order = sorted(range(len(panos)), key=lambda i: (float(d[i]), str(panos[i].get("id"))))
         best = order[0]
         if float(d[best]) > self.cfg.radius_m:
-            return PanoResult.missing(f"no Mapillary 360 degree image within {self.cfg.radius_m:g} m (nearest {float(d[best]):.0f} m)")
+            return PanoResult.missing(
+                f"no Mapillary 360 degree image within {self.cfg.radius_m:g} m (nearest {float(d[best]):.0f} m)")
         im = panos[best]
         image_id = str(im["id"])
         try:
@@ -137,15 +140,18 @@ class MapillaryProvider:
         last: HttpFailure | None = None
         for _ in range(2):  # a URL can expire between the lookup and the download: look it up again once
             resp, data = self.http.get_json(
-                f"{self.base}/{image_id}", params={"fields": "thumb_2048_url"}, check=self._check, what="Mapillary image lookup"
+                f"{self.base}/{image_id}", params={"fields": "thumb_2048_url"}, check=self._check,
+                what="Mapillary image lookup",
             )
             if resp.status == 404:
                 raise HttpFailure(f"Mapillary has no image {image_id}", status=404, retryable=False)
             url = (data or {}).get("thumb_2048_url") if isinstance(data, dict) else None
             if resp.status >= 300 or not url:
-                raise HttpFailure(f"Mapillary image lookup gave no thumb_2048_url (HTTP {resp.status})", retryable=False)
+                raise HttpFailure(f"Mapillary image lookup gave no thumb_2048_url (HTTP {resp.status})",
+                                  retryable=False)
             try:
-                return self.http.get_image(url, cache=self.cache, cache_key=f"mapillary:{image_id}:2048", what="Mapillary thumbnail")
+                return self.http.get_image(url, cache=self.cache, cache_key=f"mapillary:{image_id}:2048",
+                                           what="Mapillary thumbnail")
             except HttpFailure as e:
                 if e.status not in (403, 404, 410):
                     raise

@@ -31,36 +31,43 @@ fingerprinted; changing them makes the images again.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import errno
+import fcntl
 import hashlib
 import io
 import json
 import logging
+import multiprocessing as mp
 import os
 import shutil
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+from tqdm import tqdm
 
-from core.errors import ConfigError, EmptyRegionError, InputFileError, Talk2NavError, ProviderError
-from .base import PROVIDERS, OutputWriteError, PanoRequest, PanoResult, PanosConfig, get_provider, validate_config
+from core.errors import EmptyRegionError, InputFileError, ProviderError, Talk2NavError
+from core.geo import haversine_m
+from core.io import write_json, write_jsonl, write_parquet
+from navigation.projection import four_views, roll_to_heading
+
+from ..artifacts import PANO_INDEX_SCHEMA, PANO_VIEWS, read_edges, read_node_positions, read_routes
+from ._http import BadImageError, run_bounded, scrub, verify_image_bytes, verify_image_file
+from .base import OutputWriteError, PanoRequest, PanoResult, PanosConfig
+from .registry import get_provider
 
 log = logging.getLogger(__name__)
 
-VIEWS = ("left", "front", "right", "rear")
-FILE_KEYS = ("path", "view_left", "view_front", "view_right", "view_rear")
-INDEX_COLUMNS = [
-    "pano_id", "source_pano_id", "node_id", "lat", "lon", "pano_lat", "pano_lon", "distance_m",
-    "heading_deg", "north_offset_deg", "capture_date", "attribution", "license", "provider",
-    "path", "view_left", "view_front", "view_right", "view_rear", "sha256", "width", "height",
-    "view_fov_deg", "view_size",
-]
+#: The journal keys of a panorama's five files: the panorama and its views.
+FILE_KEYS = ("path", *(f"view_{v}" for v in PANO_VIEWS))
 _DISK_FULL = {errno.ENOSPC, errno.EDQUOT} if hasattr(errno, "EDQUOT") else {errno.ENOSPC}
 DEFAULT_NETWORK_WORKERS = 16
 #: Group commit: the journal is fsync'ed at most this often (every line is
@@ -69,29 +76,7 @@ DEFAULT_NETWORK_WORKERS = 16
 JOURNAL_SYNC_S = 0.5
 
 
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--region", help="region name or path to its TOML: defaults for [panos] and for the paths below")
-    parser.add_argument("--graph", type=Path, help="graph folder with nodes.parquet (default data/<region>/graph)")
-    parser.add_argument("--routes", type=Path, help="routes.jsonl (default data/<region>/routes.jsonl)")
-    parser.add_argument("--out", type=Path, help="output folder (default data/<region>/panos)")
-    parser.add_argument(
-        "--provider",
-        choices=PROVIDERS,
-        help="where panoramas come from (default: $PROVIDER, else the region's [panos] provider, else render)",
-    )
-    parser.add_argument("--workers", type=int, help="parallel workers (default: CPU count for render, 16 for network providers)")
-    parser.add_argument("--limit-routes", type=int, metavar="N", help="only the first N routes (a quick look)")
-    parser.add_argument("--width", type=int, help="panorama width in pixels (2:1; default 1024)")
-    parser.add_argument("--height", type=int, help="panorama height in pixels (default width / 2)")
-    parser.add_argument("--view-fov", type=float, help="horizontal field of view of the four views in degrees (default 90)")
-    parser.add_argument("--view-size", type=int, help="side of the square views in pixels (default 256)")
-    parser.add_argument("--radius-m", type=float, help="snap radius: no imagery within it means 'missing' (default 50)")
-    parser.add_argument("--folder", help="for --provider folder: the directory of equirectangular images")
-    parser.add_argument("--folder-csv", help="for --provider folder: the CSV file,lat,lon,heading[,date] (default <folder>/index.csv)")
-    parser.add_argument("--refetch-missing", action="store_true", help="ask again for nodes an earlier run found no imagery for")
+# --------------------------------------------------------------------------- jobs
 
 
 @dataclass(frozen=True)
@@ -112,128 +97,46 @@ def heading_key(heading_deg: float) -> int:
     return int(round(float(heading_deg))) % 360
 
 
-def run(args: argparse.Namespace) -> int:
+def attach_panoramas(cfg: PanosConfig, *, graph_dir: Path, routes_path: Path, out_dir: Path,
+                     limit_routes: int | None = None, refetch_missing: bool = False) -> dict[str, Any]:
+    """Run the panos stage: every route node's panorama and views, and the corridor's when ``corridor_m`` > 0.
+
+    ``limit_routes`` keeps the first N routes (a quick look). Logs one summary
+    line per pass and raises when no image at all was found (:func:`check_outcome`);
+    returns the route pass's counts.
+    """
     t0 = time.perf_counter()
-    cfg, graph_dir, routes_path, out_dir = resolve_settings(args)
-    routes = load_routes(routes_path, limit=args.limit_routes)
-    nodes = load_nodes(graph_dir)
+    routes = read_routes(routes_path, limit=limit_routes)
+    nodes = read_node_positions(graph_dir)
     jobs = jobs_from_routes(routes, nodes, routes_path=routes_path)
     if cfg.corridor_m > 0:
         # Before the route pass, whose summary.json marks the whole stage as done.
         t1 = time.perf_counter()
         cjobs = corridor_jobs(jobs, nodes, graph_dir, cfg.corridor_m)
         cs = fetch_panoramas(cjobs, [], cfg, out_dir=out_dir / "corridor", graph_dir=graph_dir,
-                             refetch_missing=bool(args.refetch_missing))
+                             refetch_missing=refetch_missing)
         log.info("Corridor panoramas for %s nodes within %g m of a route: %s found, %s missing, %s failed; "
                  "wrote %s images in %.1f s -> %s", f"{cs['nodes']:,}", cfg.corridor_m, f"{cs['found']:,}",
                  f"{cs['missing']:,}", f"{cs['failed']:,}", f"{cs['written']:,}", time.perf_counter() - t1,
                  out_dir / "corridor")
-    summary = fetch_panoramas(
-        jobs, routes, cfg, out_dir=out_dir, graph_dir=graph_dir, refetch_missing=bool(args.refetch_missing)
-    )
-    dt = time.perf_counter() - t0
+    summary = fetch_panoramas(jobs, routes, cfg, out_dir=out_dir, graph_dir=graph_dir,
+                              refetch_missing=refetch_missing)
     log.info(
         "Panoramas for %s of %s route nodes from %s: %s found, %s missing, %s failed; "
         "wrote %s images (%s kept from an earlier run) in %.1f s -> %s",
         f"{summary['found']:,}", f"{summary['nodes']:,}", cfg.provider, f"{summary['found']:,}",
         f"{summary['missing']:,}", f"{summary['failed']:,}", f"{summary['written']:,}", f"{summary['reused']:,}",
-        dt, out_dir,
+        time.perf_counter() - t0, out_dir,
     )
     check_outcome(summary, cfg, out_dir)
-    return 0
-
-
-def resolve_settings(args: argparse.Namespace) -> tuple[PanosConfig, Path, Path, Path]:
-    """Merge defaults, the region's [panos] section, $PROVIDER and the command line."""
-    from ..config import dataclass_from_section, load_region
-
-    cfg = PanosConfig()
-    where = "panos settings"
-    region = None
-    if getattr(args, "region", None):
-        region = load_region(args.region)
-        where = f"{region.path} [panos]"
-        cfg = dataclass_from_section(PanosConfig, region.section("panos"), where=where)
-    env_provider = os.environ.get("PROVIDER", "").strip()
-    provider = args.provider or env_provider or cfg.provider
-    width, height = args.width, args.height
-    if width and not height:
-        height = width // 2
-    elif height and not width:
-        width = height * 2
-    cfg = cfg.replace(
-        provider=provider,
-        workers=args.workers,
-        width=width,
-        height=height,
-        view_fov_deg=args.view_fov,
-        view_size=args.view_size,
-        radius_m=args.radius_m,
-        folder=args.folder,
-        folder_csv=args.folder_csv,
-    )
-    if args.provider is None and env_provider and env_provider not in PROVIDERS:
-        msg = f"$PROVIDER is {env_provider!r}; pick one of {', '.join(PROVIDERS)}."
-        raise ConfigError(msg)
-    validate_config(cfg, where=where)
-
-    def pick(value: Path | None, default: str, flag: str) -> Path:
-        if value is not None:
-            return Path(value)
-        if region is None:
-            msg = f"Give {flag} (or --region NAME for the default data/<region>/ paths)."
-            raise ConfigError(msg)
-        return region.out_dir / default
-
-    return cfg, pick(args.graph, "graph", "--graph DIR"), pick(args.routes, "routes.jsonl", "--routes FILE"), pick(args.out, "panos", "--out DIR")
+    return summary
 
 
 # --------------------------------------------------------------------------- inputs
 
 
-def load_routes(path: Path, *, limit: int | None = None) -> list[dict]:
-    from core.io import read_jsonl
-
-    routes = read_jsonl(path)
-    if limit is not None:
-        if limit < 1:
-            msg = f"--limit-routes must be at least 1, got {limit!r}."
-            raise ConfigError(msg)
-        routes = routes[:limit]
-    problems = []
-    for i, r in enumerate(routes, 1):
-        nodes, heads = r.get("nodes"), r.get("headings_deg")
-        if not isinstance(nodes, list) or not nodes:
-            problems.append(f"line {i}: 'nodes' must be a non-empty list")
-        elif not isinstance(heads, list) or len(heads) != len(nodes):
-            problems.append(f"line {i}: 'headings_deg' must list one heading per node ({len(nodes)})")
-        if "route_id" not in r:
-            problems.append(f"line {i}: no 'route_id'")
-    if problems:
-        msg = f"{str(path)!r} is not a routes file: " + "; ".join(problems[:10]) + "; regenerate it with the routes stage."
-        raise InputFileError(msg)
-    if not routes:
-        msg = f"{str(path)!r} has no routes; run the routes stage first."
-        raise InputFileError(msg)
-    return routes
-
-
-def load_nodes(graph_dir: Path) -> dict[int, tuple[float, float]]:
-    import pandas as pd
-
-    path = Path(graph_dir) / "nodes.parquet"
-    if not path.exists():
-        msg = f"{str(path)!r} does not exist; run the graph stage first (or fix --graph)."
-        raise InputFileError(msg)
-    try:
-        df = pd.read_parquet(path, columns=["node_id", "lat", "lon"])
-    except Exception as e:  # pyarrow raises several types for a damaged file
-        msg = f"{str(path)!r} cannot be read as a node table with node_id, lat, lon ({e}); rebuild the graph."
-        raise InputFileError(msg) from e
-    return {int(n): (float(a), float(b)) for n, a, b in zip(df["node_id"], df["lat"], df["lon"])}
-
-
-def jobs_from_routes(routes: list[dict], nodes: dict[int, tuple[float, float]], *, routes_path: Path | str = "routes") -> list[NodeJob]:
+def jobs_from_routes(routes: list[dict], nodes: dict[int, tuple[float, float]], *,
+                     routes_path: Path | str = "routes") -> list[NodeJob]:
     """One job per distinct node, in first-seen order, with its distinct whole-degree headings."""
     headings: dict[int, list[int]] = {}
     unknown = []
@@ -250,8 +153,9 @@ def jobs_from_routes(routes: list[dict], nodes: dict[int, tuple[float, float]], 
     if unknown:
         rid, n = unknown[0]
         msg = (
-            f"{str(routes_path)!r}: {len(unknown):,} route nodes are not in the graph (first: node {n} of route {rid!r}); "
-            "the routes were sampled from a different graph: rerun the routes stage."
+            f"{str(routes_path)!r}: {len(unknown):,} route nodes are not in the graph "
+            f"(first: node {n} of route {rid!r}); the routes were sampled from a different graph: "
+            "rerun the routes stage."
         )
         raise InputFileError(msg)
     return [NodeJob(n, nodes[n][0], nodes[n][1], tuple(hs)) for n, hs in headings.items()]
@@ -264,21 +168,13 @@ def corridor_jobs(route_jobs: list[NodeJob], nodes: dict[int, tuple[float, float
     These are the nodes a follower reaches after a wrong turn (the annotation app's
     follow task); the viewer turns a panorama to any heading, so one image per node is enough.
     """
-    import pandas as pd
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import dijkstra
-
-    path = Path(graph_dir) / "edges.parquet"
-    try:
-        edges = pd.read_parquet(path, columns=["u", "v", "length_m"])
-    except (OSError, ValueError) as e:
-        msg = f"{str(path)!r} cannot be read for the panorama corridor ({e}); rebuild the graph."
-        raise InputFileError(msg) from e
+    edges = read_edges(graph_dir)
     n = max(nodes) + 1 if nodes else 0
     on_route = sorted({j.node_id for j in route_jobs})
     if not on_route or n == 0:
         return []
-    adj = sp.csr_matrix((edges["length_m"].to_numpy(float), (edges["u"].to_numpy(), edges["v"].to_numpy())), shape=(n, n))
+    weights, ends = edges["length_m"].to_numpy(float), (edges["u"].to_numpy(), edges["v"].to_numpy())
+    adj = sp.csr_matrix((weights, ends), shape=(n, n))
     dist = dijkstra(adj, indices=on_route, limit=float(corridor_m), min_only=True)
     near = np.flatnonzero(np.isfinite(dist))
     keep = sorted(set(int(x) for x in near) - set(on_route))
@@ -422,69 +318,22 @@ def fetch_panoramas(
             (out_dir / "summary.json").unlink()  # written again only when this run completes
         journal = Journal(out_dir / "journal.jsonl")
         fp = settings_fingerprint(cfg)
-        prior = journal.load()
-        state = State.from_records(prior, fp)
-        live = len(state.panos) + len(state.nodes)
-        if len(prior) > 2 * live + 1000:  # mostly superseded lines (many resumes, changed settings): compact
-            from core.io import write_jsonl
-
-            write_jsonl(journal.path, [*state.panos.values(), *state.nodes.values()])
-        if prior:
-            write_outputs(jobs, routes, state, cfg, out_dir)  # the index is whole again before any new work
-
-        todo: list[NodeJob] = []
-        reused = 0
-        for job in jobs:
-            want = [h for h in job.headings if not state.done(pano_id_for(cfg.provider, job.node_id, h), out_dir)]
-            prev = state.nodes.get(job.node_id)
-            if not want:
-                reused += len(job.headings)
-                continue
-            if prev and prev.get("status") == "missing" and not refetch_missing:
-                continue
-            todo.append(NodeJob(job.node_id, job.lat, job.lon, tuple(want)))
-            reused += len(job.headings) - len(want)
-
+        state, resumed = _resume(journal, fp, jobs, routes, cfg, out_dir)
+        todo, reused = _plan(jobs, state, cfg, out_dir, refetch_missing=refetch_missing)
         cache_dir = (Path(cfg.cache_dir) if cfg.cache_dir else out_dir / "cache") if cfg.cache else None
-        written = 0
+        # A run refused before its first node (bad key) leaves no outputs behind.
+        run = _Fetch(cfg, out_dir, graph_dir, cache_dir, journal, state, fp, provider=provider, started=resumed)
         interrupted: BaseException | None = None
-        first_failure = ""
-        ctx = None
-        started = bool(prior)  # a run refused before its first node (bad key) leaves no outputs behind
         try:
             if todo:
-                if provider is None:
-                    provider = get_provider(cfg.provider, cfg, graph_dir, cache_dir=cache_dir)
-                    # A CPU-bound provider (the renderer) gets a process pool whose workers build their own.
-                    cpu = bool(getattr(provider, "cpu_bound", False))
-                else:
-                    cpu = False  # a provider object handed in is shared by threads
-                workers = cfg.workers or ((os.cpu_count() or 1) if cpu else DEFAULT_NETWORK_WORKERS)
-                preflight = getattr(provider, "preflight", None)
-                if callable(preflight):
-                    j = todo[0]
-                    preflight(PanoRequest(j.node_id, j.lat, j.lon, float(j.headings[0])))
-                ctx = _Context(provider, cfg, out_dir, fp)
-                for outcome in _execute(ctx, todo, workers=workers, cpu_bound=cpu, graph_dir=graph_dir, cache_dir=cache_dir):
-                    started = True
-                    journal.append(outcome["records"])
-                    for r in outcome["records"]:
-                        state.add(r)
-                    written += sum(1 for r in outcome["records"] if r["kind"] == "pano")
-                    if outcome["status"] == "failed" and not first_failure:
-                        first_failure = outcome["reason"]
-                        log.warning("node %d failed: %s", outcome["node_id"], outcome["reason"])
+                run.fetch(todo)
         except (Talk2NavError, KeyboardInterrupt) as e:
             interrupted = e
         finally:
-            journal.close()
-            close = getattr(provider, "close", None)
-            if callable(close):
-                with contextlib.suppress(Exception):
-                    close()
+            run.close()
             counts = {}
             try:
-                if started or interrupted is None:
+                if run.started or interrupted is None:
                     counts = write_outputs(jobs, routes, state, cfg, out_dir)
             except OSError as e:
                 if interrupted is None:
@@ -492,18 +341,100 @@ def fetch_panoramas(
             shutil.rmtree(out_dir / ".tmp", ignore_errors=True)
         if interrupted is not None:
             raise interrupted
-        counts.update(written=written, reused=reused, first_failure=first_failure)
-        try:
-            from core.io import write_json
-
-            if counts.get("found", 0) or not jobs:  # a run with no image at all is an error (check_outcome)
-                write_json(
-                    out_dir / "summary.json",
-                    {**counts, "provider": cfg.provider, "fingerprint": fp, "settings": _public_settings(cfg)},
-                )
-        except OSError as e:
-            raise _write_error(e, out_dir / "summary.json") from None
+        counts.update(written=run.written, reused=reused, first_failure=run.first_failure)
+        if counts.get("found", 0) or not jobs:  # a run with no image at all is an error (check_outcome)
+            summary = {**counts, "provider": cfg.provider, "fingerprint": fp, "settings": _public_settings(cfg)}
+            try:
+                write_json(out_dir / "summary.json", summary)
+            except OSError as e:
+                raise _write_error(e, out_dir / "summary.json") from None
         return counts
+
+
+def _resume(journal: Journal, fp: str, jobs: list[NodeJob], routes: list[dict], cfg: PanosConfig,
+            out_dir: Path) -> tuple[State, bool]:
+    """Rebuild the state from the journal (compacting it when mostly superseded) and make the index whole.
+
+    Returns the state and whether an earlier run left a journal.
+    """
+    prior = journal.load()
+    state = State.from_records(prior, fp)
+    live = len(state.panos) + len(state.nodes)
+    if len(prior) > 2 * live + 1000:  # mostly superseded lines (many resumes, changed settings): compact
+        write_jsonl(journal.path, [*state.panos.values(), *state.nodes.values()])
+    if prior:
+        write_outputs(jobs, routes, state, cfg, out_dir)  # the index is whole again before any new work
+    return state, bool(prior)
+
+
+def _plan(jobs: list[NodeJob], state: State, cfg: PanosConfig, out_dir: Path, *,
+          refetch_missing: bool) -> tuple[list[NodeJob], int]:
+    """The jobs still to do (only their headings without a whole image) and how many images are kept."""
+    todo: list[NodeJob] = []
+    reused = 0
+    for job in jobs:
+        want = [h for h in job.headings if not state.done(pano_id_for(cfg.provider, job.node_id, h), out_dir)]
+        prev = state.nodes.get(job.node_id)
+        if not want:
+            reused += len(job.headings)
+            continue
+        if prev and prev.get("status") == "missing" and not refetch_missing:
+            continue
+        todo.append(NodeJob(job.node_id, job.lat, job.lon, tuple(want)))
+        reused += len(job.headings) - len(want)
+    return todo, reused
+
+
+@dataclass
+class _Fetch:
+    """One fetch run over ``out_dir``: its settings, journal and state, and what it has done so far."""
+
+    cfg: PanosConfig
+    out_dir: Path
+    graph_dir: Path | None
+    cache_dir: Path | None
+    journal: Journal
+    state: State
+    fp: str
+    #: A provider handed in (tests, benchmarks; shared by threads), else built on the first fetch.
+    provider: Any = None
+    #: Whether the outputs are to be (re)written: a node was processed, or an earlier run left a journal.
+    started: bool = False
+    written: int = 0
+    first_failure: str = ""
+
+    def fetch(self, todo: list[NodeJob]) -> None:
+        """Process ``todo``, journalling each node's records as it finishes."""
+        cfg = self.cfg
+        cpu = False  # a provider object handed in is shared by threads
+        if self.provider is None:
+            self.provider = get_provider(cfg.provider, cfg, self.graph_dir, cache_dir=self.cache_dir)
+            # A CPU-bound provider (the renderer) gets a process pool whose workers build their own.
+            cpu = bool(getattr(self.provider, "cpu_bound", False))
+        workers = cfg.workers or ((os.cpu_count() or 1) if cpu else DEFAULT_NETWORK_WORKERS)
+        preflight = getattr(self.provider, "preflight", None)
+        if callable(preflight):
+            j = todo[0]
+            preflight(PanoRequest(j.node_id, j.lat, j.lon, float(j.headings[0])))
+        ctx = _Context(self.provider, cfg, self.out_dir, self.fp)
+        for outcome in _execute(ctx, todo, workers=workers, cpu_bound=cpu, graph_dir=self.graph_dir,
+                                cache_dir=self.cache_dir):
+            self.started = True
+            self.journal.append(outcome["records"])
+            for r in outcome["records"]:
+                self.state.add(r)
+            self.written += sum(1 for r in outcome["records"] if r["kind"] == "pano")
+            if outcome["status"] == "failed" and not self.first_failure:
+                self.first_failure = outcome["reason"]
+                log.warning("node %d failed: %s", outcome["node_id"], outcome["reason"])
+
+    def close(self) -> None:
+        """Close the journal (fsync'ed) and the provider."""
+        self.journal.close()
+        close = getattr(self.provider, "close", None)
+        if callable(close):
+            with contextlib.suppress(Exception):
+                close()
 
 
 def _public_settings(cfg: PanosConfig) -> dict[str, Any]:
@@ -519,7 +450,8 @@ def check_outcome(summary: dict, cfg: PanosConfig, out_dir: Path) -> None:
     if summary["failed"] == 0:
         msg = (
             f"None of the {summary['nodes']:,} route nodes has {cfg.provider} imagery within {cfg.radius_m:g} m; "
-            f"every node is listed in {str(out_dir / 'missing.jsonl')!r}. Pick another region or provider, or a larger radius_m."
+            f"every node is listed in {str(out_dir / 'missing.jsonl')!r}. Pick another region or provider, "
+            "or a larger radius_m."
         )
         raise EmptyRegionError(msg)
     msg = (
@@ -532,8 +464,6 @@ def check_outcome(summary: dict, cfg: PanosConfig, out_dir: Path) -> None:
 @contextlib.contextmanager
 def _exclusive(out_dir: Path):
     """Hold an advisory lock on ``out_dir`` so two runs never write the same journal."""
-    import fcntl
-
     fh = open(out_dir / ".lock", "a+b")
     try:
         try:
@@ -572,10 +502,6 @@ def _process_in_worker(job: NodeJob) -> dict:
 
 def _execute(ctx: _Context, todo: list[NodeJob], *, workers: int, cpu_bound: bool, graph_dir, cache_dir):
     """Yield each job's outcome: inline for one worker, else on a process (CPU) or thread pool."""
-    from tqdm import tqdm
-
-    from ._http import run_bounded
-
     bar = tqdm(total=len(todo), unit="node", desc=f"panos {ctx.cfg.provider}", dynamic_ncols=True, mininterval=0.5)
     try:
         if workers <= 1:
@@ -585,9 +511,6 @@ def _execute(ctx: _Context, todo: list[NodeJob], *, workers: int, cpu_bound: boo
                 yield outcome
             return
         if cpu_bound:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
             # forkserver: workers fork from a clean server that imported the renderer once
             # (no threads are inherited, unlike fork; no per-worker imports, unlike spawn).
             mp_ctx = mp.get_context("forkserver")
@@ -600,8 +523,6 @@ def _execute(ctx: _Context, todo: list[NodeJob], *, workers: int, cpu_bound: boo
             )
             fn = _process_in_worker
         else:
-            from concurrent.futures import ThreadPoolExecutor
-
             executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="panos")
 
             def fn(job):
@@ -643,9 +564,6 @@ def process_job(ctx: _Context, job: NodeJob) -> dict:
         rec = {"kind": "node", "fp": ctx.fp, "node_id": job.node_id, "status": status, "reason": _scrubbed(reason)}
         return {"node_id": job.node_id, "status": status, "reason": rec["reason"], "records": [rec]}
 
-    from core.geo import haversine_m
-    from navigation.projection import four_views, roll_to_heading
-
     records = []
     pano_lat = job.lat if result.pano_lat is None else float(result.pano_lat)
     pano_lon = job.lon if result.pano_lon is None else float(result.pano_lon)
@@ -656,9 +574,9 @@ def process_job(ctx: _Context, job: NodeJob) -> dict:
         views = four_views(rolled, fov_deg=cfg.view_fov_deg, size=cfg.view_size)
         shard = f"images/{job.node_id // 1000:03d}"
         rel = f"{shard}/{pid}.{cfg.image_format}"
-        rel_views = {v: f"{shard}/{pid}.{v}.{cfg.image_format}" for v in VIEWS}
+        rel_views = {v: f"{shard}/{pid}.{v}.{cfg.image_format}" for v in PANO_VIEWS}
         sizes = {}
-        for v in VIEWS:
+        for v in PANO_VIEWS:
             _, sizes[f"view_{v}"] = write_image(ctx.out_dir, rel_views[v], views[v], cfg)
         sha, sizes["path"] = write_image(ctx.out_dir, rel, rolled, cfg)
         records.append(
@@ -680,7 +598,7 @@ def process_job(ctx: _Context, job: NodeJob) -> dict:
                 "license": result.license or "",
                 "provider": cfg.provider,
                 "path": rel,
-                **{f"view_{v}": rel_views[v] for v in VIEWS},
+                **{f"view_{v}": rel_views[v] for v in PANO_VIEWS},
                 "sha256": sha,
                 "width": int(rolled.shape[1]),
                 "height": int(rolled.shape[0]),
@@ -704,8 +622,6 @@ def prepare_image(image, width: int, height: int) -> np.ndarray:
     if image is None:
         raise ValueError("the provider reported an image but returned none")
     if isinstance(image, (bytes, bytearray, memoryview)):
-        from ._http import BadImageError, verify_image_bytes
-
         try:
             verify_image_bytes(bytes(image))
         except BadImageError as e:
@@ -754,8 +670,6 @@ def write_image(out_dir: Path, rel: str, arr: np.ndarray, cfg: PanosConfig) -> t
     ``durable = true`` each file is also fsync'ed before the rename (safe
     against power cuts, at one disk flush per file).
     """
-    from ._http import BadImageError, verify_image_file
-
     data = encode_image(arr, cfg)
     final = out_dir / rel
     tmp_dir = out_dir / ".tmp"
@@ -809,20 +723,15 @@ def _reason(e: BaseException) -> str:
 def _scrubbed(text):
     if text is None:
         return None
-    from ._http import scrub
-
     return scrub(text)
 
 
 # --------------------------------------------------------------------------- outputs
 
 
-def write_outputs(jobs: list[NodeJob], routes: list[dict], state: State, cfg: PanosConfig, out_dir: Path) -> dict[str, int]:
+def write_outputs(jobs: list[NodeJob], routes: list[dict], state: State, cfg: PanosConfig,
+                  out_dir: Path) -> dict[str, int]:
     """Write index.parquet, sequences.jsonl and missing.jsonl from the journal state (atomically)."""
-    import pandas as pd
-
-    from core.io import write_jsonl, write_parquet
-
     rows = []
     found = missing = failed = 0
     for job in jobs:
@@ -830,7 +739,7 @@ def write_outputs(jobs: list[NodeJob], routes: list[dict], state: State, cfg: Pa
         for h in job.headings:
             pid = pano_id_for(cfg.provider, job.node_id, h)
             if state.done(pid, out_dir):
-                rows.append({k: state.panos[pid].get(k) for k in INDEX_COLUMNS})
+                rows.append({k: state.panos[pid].get(k) for k in PANO_INDEX_SCHEMA})
                 ok = True
         if ok:
             found += 1
@@ -841,17 +750,7 @@ def write_outputs(jobs: list[NodeJob], routes: list[dict], state: State, cfg: Pa
             else:
                 failed += 1
     rows.sort(key=lambda r: (r["node_id"], r["heading_deg"]))
-    df = pd.DataFrame(rows, columns=INDEX_COLUMNS)
-    df = df.astype(
-        {
-            "pano_id": "string", "source_pano_id": "string", "node_id": "int64", "lat": "float64", "lon": "float64",
-            "pano_lat": "float64", "pano_lon": "float64", "distance_m": "float64", "heading_deg": "float64",
-            "north_offset_deg": "float64", "capture_date": "string", "attribution": "string", "license": "string",
-            "provider": "string", "path": "string", "view_left": "string", "view_front": "string",
-            "view_right": "string", "view_rear": "string", "sha256": "string", "width": "int64", "height": "int64",
-            "view_fov_deg": "float64", "view_size": "int64",
-        }
-    )
+    df = pd.DataFrame(rows, columns=list(PANO_INDEX_SCHEMA)).astype(PANO_INDEX_SCHEMA)
     write_parquet(out_dir / "index.parquet", df)
 
     sequences = []

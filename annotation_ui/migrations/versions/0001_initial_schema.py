@@ -1,12 +1,11 @@
 """Initial schema: regions, batches, items, workers, assignments, submissions, qualification, payments.
 
 Revision ID: 0001
-Revises: 
+Revises:
 Create Date: 2026-12-13 16:10:56.665303
 """
-from alembic import op
 import sqlalchemy as sa
-
+from alembic import op
 
 revision = '0001'
 down_revision = None

@@ -1,0 +1,394 @@
+"""The simulated crowd's runs: over HTTP against an app, through an in-process app, or straight to a file.
+
+- ``run_simulated_crowd(base_url, n_workers=..., seed=...)`` acts as simulated
+  workers against a running app: each arrives on the app's ``simulated``
+  platform (a token signed with the app's ``SECRET_KEY``; the app must run with
+  ``SIMULATED_CROWD = True``), qualifies, ranks pairs, describes routes and finishes.
+- ``run_simulated_followers(...)`` lets simulated followers walk the follow tasks
+  (``follower.SimFollower``), handed the ground truth by ``app_oracle(app)``.
+- ``crowd_pass_through_app(...)`` (``--through-app``, what ``make demo`` runs)
+  starts the app in-process on a free local port with the simulated crowd on,
+  lets the describers write every route and the followers walk them, then exports.
+- ``simulated_records(...)`` writes ``descriptions.jsonl`` records directly in the
+  docs/ARTIFACTS.md format (review ``pending``), for when no app is running.
+
+Every record the simulated crowd leaves says ``source = simulated`` and
+``platform = simulated``: the app stores its workers as simulated because they
+arrive on the simulated platform, whatever their ids (``sim-001``, ...) say.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import logging
+import os
+import random
+import shutil
+import sys
+import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import sqlalchemy as sa
+from werkzeug.serving import make_server
+
+from core.io import read_jsonl, write_jsonl
+from pipeline.config import DATA_DIR
+
+from .. import create_app, importer
+from .. import export as export_mod
+from ..cli import import_and_publish, make_follow_items, reward_for
+from ..models import Assignment, Item
+from ..platforms.simulated import NAME as SIMULATED_PLATFORM
+from ..platforms.simulated import make_simulated_token
+from .client import CrowdHTTPError, SimWorker
+from .describer import describe_route
+from .follower import SimFollower
+
+log = logging.getLogger(__name__)
+
+SOURCE = "simulated"
+PLATFORM = SIMULATED_PLATFORM
+
+
+def read_app_secret(data_dir: str | Path | None = None) -> str:
+    """Return the app's SECRET_KEY (environment, else the default instance's ``secret_key`` file)."""
+    key = os.environ.get("SECRET_KEY")
+    if key:
+        return key
+    inst = Path(os.environ.get("ANNOTATION_UI_INSTANCE") or Path(data_dir or DATA_DIR) / "annotation_ui")
+    path = inst / "secret_key"
+    if path.exists():
+        return path.read_text().strip()
+    msg = f"No SECRET_KEY in the environment and no {str(path)!r}; start the app once or set SECRET_KEY."
+    raise FileNotFoundError(msg)
+
+
+# -- the simulated crowd over HTTP ----------------------------------------------------------
+@dataclass
+class Crowd:
+    """A pool of simulated workers acting on one app over HTTP: what every crowd pass shares.
+
+    ``secret`` is the app's SECRET_KEY (default: ``read_app_secret()``); it signs
+    each worker's token for the app's ``simulated`` platform. Worker ids are
+    ``<prefix>001``, ``<prefix>002``, ... (names only: the platform, not the id,
+    makes them simulated). ``parallel`` workers run at once; ``finish`` presses
+    "I am done" at the end.
+    """
+
+    base_url: str
+    n_workers: int
+    seed: int
+    secret: str | None = None
+    graph_dir: str | Path | None = None
+    prefix: str = "sim-"
+    fetch_media: bool = True
+    think: Callable[[str], None] | None = None
+    parallel: int = 1
+    finish: bool = True
+
+    def worker_id(self, i: int) -> str:
+        return f"{self.prefix}{i + 1:03d}"
+
+    def run(self, one: Callable[[SimWorker], None], make: Callable[[int], SimWorker], summary: dict) -> dict:
+        """Arrive and qualify each worker ``make(i)`` makes, then ``one(worker)``; collect errors into ``summary``."""
+        secret = self.secret or read_app_secret()
+        lock = threading.Lock()
+
+        def each(i: int) -> None:
+            w = make(i)
+            try:
+                w.arrive(make_simulated_token(w.worker_id, secret), platform=SIMULATED_PLATFORM)
+                if not w.qualify():
+                    return
+                with lock:
+                    summary["qualified"] += 1
+                one(w)
+                if self.finish:
+                    w.finish()
+            except CrowdHTTPError as e:
+                with lock:
+                    summary["errors"].append(str(e))
+            finally:
+                w.close()
+
+        if self.parallel <= 1:
+            for i in range(self.n_workers):
+                each(i)
+        else:
+            with ThreadPoolExecutor(max_workers=self.parallel) as ex:
+                list(ex.map(each, range(self.n_workers)))
+        summary["errors"] = summary["errors"][:10]
+        return summary
+
+
+def run_simulated_crowd(base_url: str, *, n_workers: int, seed: int, kinds: Sequence[str] = ("rank", "describe"),
+                        max_tasks: Mapping[str, int] | None = None, **crowd) -> dict:
+    """Act as ``n_workers`` simulated workers over HTTP: arrive, qualify, do tasks, finish.
+
+    The other keywords are :class:`Crowd`'s (``secret``, ``graph_dir``, ``prefix``,
+    ``fetch_media``, ``think``, ``parallel``, ``finish``). The workers arrive on the
+    app's ``simulated`` platform, so the app stores them ``source = simulated``.
+    ``max_tasks`` caps tasks per worker and kind (default: until the app has none left).
+    Returns counts: workers, qualified, stored per kind, lost, errors (first few messages).
+    """
+    pool = Crowd(base_url, n_workers, seed, **crowd)
+    caps = {k: (max_tasks or {}).get(k, 10**6) for k in kinds}
+    summary = {"workers": n_workers, "qualified": 0, "stored": {k: 0 for k in kinds}, "lost": 0, "errors": []}
+    lock = threading.Lock()
+
+    def make(i: int) -> SimWorker:
+        return SimWorker(base_url, pool.worker_id(i), seed=seed, graph_dir=pool.graph_dir,
+                         fetch_media=pool.fetch_media, think=pool.think)
+
+    def one(w: SimWorker) -> None:
+        for kind in kinds:
+            for _ in range(caps[kind]):
+                res = w.take_task(kind)
+                if res == "none":
+                    break
+                with lock:
+                    if res == "stored":
+                        summary["stored"][kind] += 1
+                    else:
+                        summary["lost"] += 1
+
+    pool.run(one, make, summary)
+    log.info("Simulated crowd: %s of %s workers qualified; stored %s", f"{summary['qualified']:,}",
+             f"{n_workers:,}", ", ".join(f"{v:,} {k}" for k, v in summary["stored"].items()))
+    return summary
+
+
+def run_simulated_followers(base_url: str, *, n_workers: int, seed: int, graph_dir: str | Path, oracle,
+                            p_wrong: float = 0.12, p_lost: float = 0.2, p_early: float = 0.1, **crowd) -> dict:
+    """Act as ``n_workers`` simulated followers: arrive, qualify if asked, walk follow tasks until none are left.
+
+    ``oracle`` and the ``p_*`` noise are :class:`~.follower.SimFollower`'s; the other
+    keywords are :class:`Crowd`'s. Returns counts: workers, qualified, stored, lost,
+    wrong turns, errors (first few messages).
+    """
+    pool = Crowd(base_url, n_workers, seed, graph_dir=graph_dir, **crowd)
+    summary = {"workers": n_workers, "qualified": 0, "stored": 0, "lost": 0, "wrong_turns": 0, "errors": []}
+    lock = threading.Lock()
+
+    def make(i: int) -> SimFollower:
+        return SimFollower(base_url, pool.worker_id(i), seed=seed, graph_dir=graph_dir, oracle=oracle,
+                           fetch_media=pool.fetch_media, think=pool.think, p_wrong=p_wrong, p_lost=p_lost,
+                           p_early=p_early)
+
+    def one(w: SimFollower) -> None:
+        while True:
+            res = w.follow_task()
+            if res == "none":
+                break
+            with lock:
+                summary["stored" if res == "stored" else "lost"] += 1
+        with lock:
+            summary["wrong_turns"] += sum(x["wrong_turns"] for x in w.walks)
+
+    pool.run(one, make, summary)
+    log.info("Simulated followers: %s of %s workers qualified; walked %s instructions (%s wrong turns taken)",
+             f"{summary['qualified']:,}", f"{n_workers:,}", f"{summary['stored']:,}", f"{summary['wrong_turns']:,}")
+    return summary
+
+
+def app_oracle(app):
+    """Return ``oracle(assignment_id) -> (gold nodes, start heading)``, read from the app's database.
+
+    That is the harness's view: the follow page never shows the route.
+    """
+    def oracle(aid: str):
+        s = app.extensions["t2n_db"]["sessionmaker"]()
+        try:
+            a = s.get(Assignment, aid)
+            p = a.item.payload
+            return [int(x) for x in p["gold"]], float(p["start_heading"])
+        finally:
+            s.close()
+
+    return oracle
+
+
+# -- the direct writer (no app) ---------------------------------------------------------------
+def simulated_records(routes: Sequence[Mapping], landmarks: Sequence[Mapping], graph_dir: str | Path, *,
+                      seed: int, workers_per_route: int = 3, n_workers: int = 10,
+                      now: dt.datetime | None = None) -> list[dict]:
+    """Return descriptions.jsonl records (docs/ARTIFACTS.md), all marked simulated, review pending."""
+    by_id = {r["route_id"]: r for r in routes}
+    now = now or dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+    out = []
+    for rec in landmarks:
+        route = by_id.get(rec["route_id"])
+        if route is None:
+            continue
+        for k in range(workers_per_route):
+            wseed = seed * 1000 + k
+            pick = hashlib.sha256(f"{seed}:{rec['route_id']}:{k}".encode()).hexdigest()
+            worker = f"sim-{int(pick, 16) % n_workers + 1:03d}"
+            text = describe_route(route, rec, graph_dir, seed=wseed)
+            rng = random.Random(f"times:{seed}:{rec['route_id']}:{k}")
+            time_s = round(rng.uniform(120, 260), 1)
+            submitted = now - dt.timedelta(seconds=len(out) * 7)
+            started = submitted - dt.timedelta(seconds=time_s)
+            n_chars = sum(len(t) for t in text["landmarks"] + text["directions"])
+            aid = f"sim-{rec['route_id']}-{k}"
+            out.append({
+                "description_id": f"desc-{aid}",
+                "assignment_id": aid,
+                "route_id": rec["route_id"],
+                "worker_id": worker,
+                "platform": PLATFORM,
+                "source": SOURCE,
+                "landmarks": text["landmarks"],
+                "directions": text["directions"],
+                "started_at": started.isoformat(),
+                "submitted_at": submitted.isoformat(),
+                "time_s": time_s,
+                "keystrokes": n_chars + rng.randint(0, n_chars // 10),
+                "paste_events": 0,
+                "review": "pending",
+                "feedback": None,
+            })
+    return out
+
+
+
+# -- the command line's runs ----------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    """Run what ``python -m annotation_ui.simulated`` asked for (``__main__.add_arguments``); return the exit code."""
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    root = Path(args.data_dir) if args.data_dir else DATA_DIR
+    region = root / args.region
+    out = Path(args.out) if args.out else region / "crowd"
+    if args.through_app:
+        try:
+            return crowd_pass_through_app(args.region, out, n_workers=args.n_workers, seed=args.seed,
+                                          followers=args.followers, follows_per_route=args.follows_per_route or None)
+        except (ValueError, FileNotFoundError, CrowdHTTPError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    if args.base_url:
+        caps = {k: v for k, v in (("rank", args.max_rank), ("describe", args.max_describe)) if v is not None}
+        has_graph = (region / "graph" / "nodes.parquet").exists()
+        try:
+            summary = run_simulated_crowd(args.base_url, n_workers=args.n_workers, seed=args.seed,
+                                          secret=read_app_secret(root),
+                                          graph_dir=(region / "graph") if has_graph else None, max_tasks=caps)
+        except (ValueError, FileNotFoundError, CrowdHTTPError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(summary, indent=2))
+        return 0 if not summary["errors"] else 1
+    try:
+        routes = read_jsonl(region / "routes.jsonl")
+        landmarks = read_jsonl(region / "landmarks.jsonl")
+        records = simulated_records(routes, landmarks, region / "graph", seed=args.seed,
+                                    workers_per_route=args.workers_per_route, n_workers=args.n_workers)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    n = write_jsonl(out / "descriptions.jsonl", records)
+    log.info("Wrote %s simulated descriptions of %s routes to %s", f"{n:,}", f"{len(landmarks):,}",
+             out / "descriptions.jsonl")
+    return 0
+
+
+def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int, followers: int = 1,
+                           follows_per_route: int | None = 1) -> int:
+    """Run the labelled simulated crowd through a real app on a local socket, then export.
+
+    The app uses the region's own database (``data/<region>/crowd/annotations.db``
+    unless DATABASE_URL says otherwise), so `make serve` afterwards shows these
+    submissions to the requester; this run alone switches the simulated crowd's
+    platform on (``SIMULATED_CROWD``). First the describers write every route; then,
+    with ``followers`` > 0, follow items are made from the stored descriptions
+    (the first ``follows_per_route`` of each route; None: all) and the simulated
+    followers walk them (never a route they described; no images fetched, to stay quick).
+    ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json`` are
+    copied to ``out``: the ranking judgements of the demo come from ``simulate-rank``.
+    """
+    os.environ.setdefault("REGION", region)
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)  # one line per request is noise here
+    logging.getLogger("alembic").setLevel(logging.WARNING)  # its plugin and context lines too
+    app = create_app({"SIMULATED_CROWD": True})
+    _import_once(app, region)
+    server = make_server("127.0.0.1", 0, app, threaded=True)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{server.server_port}"
+    follow = {"stored": 0, "wrong_turns": 0, "errors": []}
+    try:
+        graph = Path(app.config["DATA_DIR"]) / region / "graph"
+        has_graph = (graph / "nodes.parquet").exists()
+        summary = run_simulated_crowd(base, n_workers=n_workers, seed=seed, secret=app.config["SECRET_KEY"],
+                                      graph_dir=graph if has_graph else None, kinds=("describe",), parallel=2)
+        if followers > 0 and has_graph and not summary["errors"]:
+            _publish_follows(app, region, followers=followers, per_route=follows_per_route)
+            follow = run_simulated_followers(base, n_workers=n_workers, seed=seed, graph_dir=graph,
+                                             oracle=app_oracle(app), secret=app.config["SECRET_KEY"], parallel=2,
+                                             fetch_media=False)
+    finally:
+        server.shutdown()
+        thread.join(timeout=10)
+    errors = summary["errors"] + follow["errors"]
+    if errors:
+        msg = f"the simulated crowd hit errors in the app: {errors[:3]}"
+        raise CrowdHTTPError(msg)
+    counts = _export_to(app, region, out)
+    rows = [r for r in json.loads((out / "follows_summary.json").read_text())["rows"] if r["level"] == "all"]
+    row = "; ".join(f"{r['source']}: SPL {100 * r['spl']:.1f}%, NE {r['ne_m']:,.1f} m, SR {100 * r['success']:.1f}%"
+                    for r in rows) or "no walks"
+    log.info("Simulated crowd pass through the app: %s workers qualified, %s route descriptions stored, %s walks "
+             "(%s wrong turns); exported %s descriptions and %s follows (source = simulated) -> %s; Human-row "
+             "stand-in: %s", f"{summary['qualified']:,}", f"{summary['stored']['describe']:,}",
+             f"{follow['stored']:,}", f"{follow['wrong_turns']:,}", f"{counts['descriptions']:,}",
+             f"{counts['follows']:,}", out, row)
+    return 0
+
+
+def _import_once(app, region: str) -> None:
+    """Import and publish the region's tasks unless the app's database holds items already."""
+    with app.app_context():
+        s = app.extensions["t2n_db"]["sessionmaker"]()
+        try:
+            have = s.scalar(sa.select(sa.func.count()).select_from(Item))
+        finally:
+            s.close()
+        if not have:  # the importer logs its own summary lines
+            import_and_publish(region, publish=True, workers=None)
+
+
+def _publish_follows(app, region: str, *, followers: int, per_route: int | None) -> None:
+    """Make follow items from the stored descriptions and publish them, ``followers`` walks each."""
+    with app.app_context():
+        s = app.extensions["t2n_db"]["sessionmaker"]()
+        try:
+            make_follow_items(s, region, per_route=per_route)  # the importer logs its summary
+            importer.publish(s, region=region, kind="follow", workers_per_item=followers,
+                             reward_cents=reward_for("follow"))
+            s.commit()
+        finally:
+            s.close()
+
+
+def _export_to(app, region: str, out: Path) -> dict:
+    """Export the app's descriptions and follows, then move each file into ``out`` atomically; return the counts."""
+    names = ("descriptions.jsonl", "follows.jsonl", "follows_summary.json")
+    with app.app_context(), tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
+        s = app.extensions["t2n_db"]["sessionmaker"]()
+        try:
+            counts = export_mod.export(s, tmp, region=region, write_empty=True)
+        finally:
+            s.close()
+        out.mkdir(parents=True, exist_ok=True)
+        # follows first, descriptions last: descriptions.jsonl is the file Make looks at.
+        for name in names[::-1]:
+            shutil.copyfile(Path(tmp) / name, out / f".{name}.tmp")
+            os.replace(out / f".{name}.tmp", out / name)
+    return counts
