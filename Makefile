@@ -142,7 +142,7 @@ $(VENV)/.installed-dev: $(VENV)/.installed
 install: $(VENV)/.installed-dev ## create .venv and install the project with its test tools
 
 # Debian packages some tests need: Chromium (Playwright's browser tests) and nginx
-# (tests/test_deploy.py's reverse proxy). Installed only when missing and when we
+# (tests/annotation_ui/test_deploy.py's reverse proxy). Installed only when missing and when we
 # may (root with apt-get); otherwise those tests skip.
 system-deps: ## install Debian's chromium and nginx for the browser and proxy tests (needs root)
 	@if { [ ! -x /usr/bin/chromium ] || [ ! -x /usr/sbin/nginx ]; } && command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \

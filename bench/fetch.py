@@ -1,7 +1,7 @@
 """Fetch throughput: bounded concurrency against strictly sequential, side by side in one run.
 
 Serves 500 distinct Street View Static images from the local fake server
-(``tests/_fake_streetview.py``) with 50 ms of injected latency per request, and
+(``tests/pipeline/_fake_streetview.py``) with 50 ms of injected latency per request, and
 downloads them (the server runs in a child process) through the panos stage's own machinery: ``HttpClient`` (rate
 limiter, retries, one session per thread), ``RawCache.put_verified`` (temp file,
 Pillow verify + load, rename) and ``run_bounded`` on a thread pool. Each mode
@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     # The server renders and encodes every image before it starts, so the timed runs measure fetching only.
-    cmd = [sys.executable, str(ROOT / "tests" / "_fake_streetview.py"), "--latency-ms", str(args.latency_ms),
-           "--warm-static", str(args.n), "--size", str(args.size)]
+    cmd = [sys.executable, str(ROOT / "tests" / "pipeline" / "_fake_streetview.py"),
+           "--latency-ms", str(args.latency_ms), "--warm-static", str(args.n), "--size", str(args.size)]
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         url, key = proc.stdout.readline().split()

@@ -117,7 +117,8 @@ def bench_build(repeats: int) -> str:
     mx = statistics.median(res["osmnx"]["times"])
     return (
         "### Graph build: San Francisco roads (1,869 ways, 5,650 nodes)\n\n"
-        f"| builder | median s ({repeats} untraced runs) | peak MB (one tracemalloc run) | nodes | edges |\n|---|---|---|---|---|\n"
+        f"| builder | median s ({repeats} untraced runs) | peak MB (one tracemalloc run) | nodes | edges |\n"
+        "|---|---|---|---|---|\n"
         f"| this project (`graph_from_osm`, 10 m densified, directed) | {mo:.3f} | {res['ours']['peak_mb']:.1f} | "
         f"{res['ours']['nodes']:,} | {res['ours']['edges']:,} |\n"
         f"| osmnx {__import__('osmnx').__version__} (`graph_from_xml`, simplified) | {mx:.3f} | "
@@ -173,7 +174,8 @@ def bench_routes(n_pairs: int) -> str:
         f"{n_pairs:,} random source-destination pairs, the same for both, 3 interleaved rounds.\n\n"
         "| router | median s | routes/s | ms/route |\n|---|---|---|---|\n"
         f"| this project (`Router`, numba A*) | {mo:.3f} | {n_pairs / mo:,.0f} | {1000 * mo / n_pairs:.2f} |\n"
-        f"| networkx {nx.__version__} `astar_path`, same heuristic | {mn:.3f} | {n_pairs / mn:,.0f} | {1000 * mn / n_pairs:.2f} |\n\n"
+        f"| networkx {nx.__version__} `astar_path`, same heuristic | {mn:.3f} | {n_pairs / mn:,.0f} | "
+        f"{1000 * mn / n_pairs:.2f} |\n\n"
         f"Speed-up: **{mn / mo:.1f}x** routes per second. Path lengths identical: max |difference| = "
         f"{diff.max():.2e} m over {n_pairs:,} routes.\n"
     )

@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     nodes = pd.read_parquet(gdir / "nodes.parquet")
     rng = np.random.default_rng(args.seed)
     pick = np.sort(rng.choice(len(nodes), size=min(args.n, len(nodes)), replace=False))
-    spots = [(float(nodes.lat[i]), float(nodes.lon[i]), float(nodes.out_bearings[i][0]) if len(nodes.out_bearings[i]) else 0.0)
+    spots = [(float(nodes.lat[i]), float(nodes.lon[i]),
+              float(nodes.out_bearings[i][0]) if len(nodes.out_bearings[i]) else 0.0)
              for i in pick]
     size = {"width": args.width, "height": args.height}
 
@@ -116,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         "graph": str(gdir),
         "n": len(spots),
         "size": f"{args.width}x{args.height}",
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs, "
+                   f"Python {platform.python_version()}",
         "scene_build_s": round(scene_s, 3),
         "first_render_s_incl_compile_or_cache_load": round(compile_s, 3),
         "cold_pass_panos_per_s": round(len(spots) / cold_s, 2),
@@ -142,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
                         "identical_pixel_share_brute_vs_grid": round(statistics.median(t_same), 4)}
         for name in t_times:
             t = np.array(t_times[name])
-            res["tiled"][name] = {"panos_per_s": round(len(t) / t.sum(), 2), "median_ms": round(1000 * float(np.median(t)), 2),
+            res["tiled"][name] = {"panos_per_s": round(len(t) / t.sum(), 2),
+                                  "median_ms": round(1000 * float(np.median(t)), 2),
                                   "p90_ms": round(1000 * float(np.quantile(t, 0.9)), 2),
                                   "panos_per_cpu_s": round(len(t) / t_cpu[name], 2),
                                   "cpu_over_wall": round(t_cpu[name] / t.sum(), 3)}
@@ -152,20 +155,21 @@ def main(argv: list[str] | None = None) -> int:
     (OUT / "render.json").write_text(json.dumps(res, indent=2) + "\n")
 
     print(f"## Renderer (bench/render.py, {res['size']}, one core, {res['n']} graph nodes of {gdir.name})\n")
-    print(f"Machine: {res['machine']}. Scene: {res['walls']:,} wall pieces, {res['signs']:,} signs, {res['trees']:,} trees; "
-          f"built in {scene_s:.2f} s.\n")
+    print(f"Machine: {res['machine']}. Scene: {res['walls']:,} wall pieces, {res['signs']:,} signs, "
+          f"{res['trees']:,} trees; built in {scene_s:.2f} s.\n")
     print("| variant | panoramas/s (wall) | panoramas per CPU-second | median ms | p90 ms | CPU/wall |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, label in (("grid", "grid prefilter (shipped)"), ("brute", "brute force (all walls)")):
         r = res[name]
-        print(f"| {label} | {r['panos_per_s']:.1f} | {r['panos_per_cpu_s']:.1f} | {r['median_ms']:.1f} | {r['p90_ms']:.1f} "
-              f"| {r['cpu_over_wall']:.2f} |")
+        print(f"| {label} | {r['panos_per_s']:.1f} | {r['panos_per_cpu_s']:.1f} | {r['median_ms']:.1f} "
+              f"| {r['p90_ms']:.1f} | {r['cpu_over_wall']:.2f} |")
     if tiled is not None:
         tr = res["tiled"]
         for name, label in (("grid", "grid, tiled city"), ("brute", "brute force, tiled city")):
             r = tr[name]
             print(f"| {label} ({tr['tiles']}, {tr['walls']:,} wall pieces, n={tr['n']}) | {r['panos_per_s']:.1f} "
-                  f"| {r['panos_per_cpu_s']:.1f} | {r['median_ms']:.1f} | {r['p90_ms']:.1f} | {r['cpu_over_wall']:.2f} |")
+                  f"| {r['panos_per_cpu_s']:.1f} | {r['median_ms']:.1f} | {r['p90_ms']:.1f} "
+                  f"| {r['cpu_over_wall']:.2f} |")
         print(f"\nTiled city: grid over brute force (median) {tr['speedup_grid_over_brute_median']:.2f}x, "
               f"identical pixels {tr['identical_pixel_share_brute_vs_grid']:.2%}.")
     print(f"\nGrid over brute force (median): {res['speedup_grid_over_brute_median']:.2f}x; "
@@ -220,7 +224,8 @@ def _tiled_scene(gdir: Path, k: int):
             ts.append(tt)
     return Scene(buildings=pd.concat(bs, ignore_index=True), trees=pd.concat(ts, ignore_index=True),
                  pois=gpd.read_parquet(gdir / "pois.parquet"), edges=pd.read_parquet(gdir / "edges.parquet"),
-                 nodes=pd.read_parquet(gdir / "nodes.parquet"), origin=(float((miny + maxy) / 2), float((minx + maxx) / 2)))
+                 nodes=pd.read_parquet(gdir / "nodes.parquet"),
+                 origin=(float((miny + maxy) / 2), float((minx + maxx) / 2)))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ Per node:
    tiles, 640 px per 90 degrees, i.e. 2,560 px round the horizon); the cube model
    assumes the Static camera has no roll and that ``pitch = +-90`` looks straight
    up / down with the image top towards the back / front (our fake server and
-   ``tests/test_providers.py`` use that model); small seams can show where
+   ``tests/pipeline/test_providers.py`` use that model); small seams can show where
    faces meet, and the nadir often shows the car. Colours and geometry along the
    horizon, which is what the perspective views and the landmark scorer use,
    are faithful.
