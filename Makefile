@@ -103,7 +103,7 @@ PROJECT_PY := $(wildcard $(foreach p,$(PKGS),$(p)/*.py $(p)/*/*.py $(p)/*/*/*.py
 STAGE_MODULES := osm=pipeline.cli.osm graph=pipeline.cli.graph routes=pipeline.cli.routes \
 	panos=pipeline.cli.panos pairs=ranking.cli.pairs simulate_rank=ranking.cli.simulate \
 	ranker=ranking.cli.train landmarks=pipeline.cli.landmarks simulate_crowd=annotation_ui.simulated.__main__ \
-	app=annotation_ui.__main__ curate=pipeline.cli.curate export=pipeline.cli.export evaluate=navigation.evaluate
+	app=annotation_ui.__main__ curate=pipeline.cli.curate export=pipeline.cli.export evaluate=navigation.cli.evaluate
 $(DEPS_MK): $(PROJECT_PY) Makefile
 	@mkdir -p $(@D)
 	@$(DEPS_PY) pipeline/_deps.py $(STAGE_MODULES) > $@.tmp && mv -f $@.tmp $@

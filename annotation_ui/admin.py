@@ -13,6 +13,8 @@ from pathlib import Path
 import sqlalchemy as sa
 from flask import Blueprint, abort, current_app, redirect, render_template, request, session, url_for
 
+from pipeline.artifacts import RegionPaths
+
 from . import allocation, db, importer, invites, quality, security
 from . import export as export_mod
 from .cli import make_follow_items, reward_for
@@ -427,7 +429,7 @@ def export():
     are pipeline inputs (the ranker's, the curation's) that only ``make`` replaces.
     """
     region = current_app.config["REGION"]
-    root = Path(current_app.config["DATA_DIR"]) / region / "crowd" / "exports"
+    root = RegionPaths.of(region, current_app.config["DATA_DIR"]).crowd_dir / "exports"
     try:
         out, counts = export_mod.export_to_new_folder(db.session(), root, region=region)
     except export_mod.NothingToExport as e:

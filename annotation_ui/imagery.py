@@ -28,6 +28,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from pipeline.artifacts import RegionPaths
 from pipeline.panoramas import render as pano_render
 from pipeline.panoramas.base import PanoRequest
 
@@ -63,8 +64,8 @@ class RegionImagery:
     """Stored and on-demand panoramas of one region."""
 
     def __init__(self, data_dir: str | Path, region: str):
-        self.root = Path(data_dir) / region
-        self.panos = self.root / "panos"
+        paths = RegionPaths.of(region, data_dir)
+        self.root, self.panos = paths.root, paths.panos_dir
         self.stored = _index_rows(self.panos / "index.parquet", "route")
         for nid, imgs in _index_rows(self.panos / "corridor" / "index.parquet", "corridor").items():
             self.stored.setdefault(nid, []).extend(imgs)
@@ -81,7 +82,7 @@ class RegionImagery:
 
     @property
     def can_render(self) -> bool:
-        return self.provider == "render" and (self.root / "graph" / "nodes.parquet").exists()
+        return self.provider == "render" and RegionPaths(self.root).nodes.exists()
 
     def stored_image(self, node: int, heading_deg: float) -> NodeImage | None:
         """The stored panorama of ``node`` whose centre faces closest to ``heading_deg``, or None."""
@@ -125,7 +126,7 @@ class RegionImagery:
                 return target
             if self._renderer is None:
                 w = int(self.settings.get("width") or 1024)
-                self._renderer = pano_render.RenderProvider(self.root / "graph", width=w, height=w // 2)
+                self._renderer = pano_render.RenderProvider(RegionPaths(self.root).graph_dir, width=w, height=w // 2)
             t0 = time.perf_counter()
             res = self._renderer.fetch(PanoRequest(int(node), float(lat), float(lon), 0.0))
             if res.status != "found" or res.image is None:
@@ -161,7 +162,7 @@ def _mtime(p: Path) -> float:
 
 def region_imagery(data_dir: str | Path, region: str) -> RegionImagery:
     """Return the region's imagery (indexes read once per process, again when they change)."""
-    panos = Path(data_dir) / region / "panos"
+    panos = RegionPaths.of(region, data_dir).panos_dir
     key = (str(panos.resolve()), _mtime(panos / "index.parquet"), _mtime(panos / "corridor" / "index.parquet"),
            _mtime(panos / "summary.json"))
     with _CACHE_LOCK:

@@ -28,6 +28,7 @@ import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from navigation.release import load_release
+from pipeline.artifacts import RegionPaths
 from pipeline.curate import assemble_instruction
 
 from .models import Assignment, Batch, Item, Region, Submission, utcnow
@@ -203,9 +204,8 @@ def _upsert_item(s: Session, known: dict[tuple[str, str], Item], region: str, ki
 def check_region_files(data_dir: str | Path, region: str) -> Path:
     """Check the region's name and that it has tasks to import; return its folder (nothing is read or made)."""
     check_region_name(region)
-    root = Path(data_dir) / region
-    tasks_path = root / "pairs" / "tasks.jsonl"
-    lm_path = root / "landmarks.jsonl"
+    paths = RegionPaths.of(region, data_dir)
+    root, tasks_path, lm_path = paths.root, paths.pair_tasks, paths.landmarks
     if not tasks_path.exists() and not lm_path.exists():
         msg = (f"Region {region!r} has neither {str(tasks_path)!r} nor {str(lm_path)!r}; "
                f"run the pipeline (`make demo` or the pairs and landmarks stages) first.")
@@ -307,13 +307,12 @@ def read_region(data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -
     Anything missing or malformed raises ImportFilesError naming the file (and line)
     and what to run, before a database is opened or written.
     """
-    root = check_region_files(data_dir, region)
-    tasks_path = root / "pairs" / "tasks.jsonl"
-    lm_path = root / "landmarks.jsonl"
+    paths = RegionPaths(check_region_files(data_dir, region))
+    tasks_path, lm_path = paths.pair_tasks, paths.landmarks
     out = RegionFiles(region=region, street_names=[], pairs=[], routes=[], qual_route=None)
 
     edges = None
-    edges_path = root / "graph" / "edges.parquet"
+    edges_path = paths.edges
     if edges_path.exists():
         edges = _read_parquet(edges_path, ("u", "v"), "rerun the graph stage")
         out.street_names = street_names_from_edges(edges)
@@ -331,8 +330,7 @@ def read_region(data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -
             out.pairs.append((t["pair_id"], payload, gold if gold in ("a", "b", "tie") else None))
 
     if lm_path.exists():
-        nodes_path = root / "graph" / "nodes.parquet"
-        index_path = root / "panos" / "index.parquet"
+        nodes_path, index_path = paths.nodes, paths.pano_index
         for p in (nodes_path, index_path):
             if not p.exists():
                 msg = f"{str(p)!r} is missing; the route pages need it. Run the graph and panos stages."
@@ -344,7 +342,7 @@ def read_region(data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -
         index = _read_parquet(index_path, ("pano_id", "path"), "rerun the panos stage")
         pano_rows = {r["pano_id"]: r for r in index.to_dict("records")}
         routes = {}
-        routes_path = root / "routes.jsonl"
+        routes_path = paths.routes
         if routes_path.exists():
             for line, r in _jsonl_records(routes_path, "regenerate it (the routes stage: make routes)"):
                 if not isinstance(r, dict) or not isinstance(r.get("route_id"), str):

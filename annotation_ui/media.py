@@ -15,6 +15,8 @@ from pathlib import Path
 from flask import Blueprint, abort, current_app, request
 from werkzeug.http import http_date
 
+from pipeline.artifacts import RegionPaths
+
 from .importer import REGION_RE
 
 bp = Blueprint("media", __name__, url_prefix="/media")
@@ -37,7 +39,7 @@ def _panos_root(data_dir: str | Path, region: str) -> str:
     if hit is None or now - hit[0] > ROOT_TTL_S:
         if len(_roots) > 1000:
             _roots.clear()
-        hit = _roots[key] = (now, os.path.realpath(Path(data_dir) / region / "panos"))
+        hit = _roots[key] = (now, os.path.realpath(RegionPaths.of(region, data_dir).panos_dir))
     return hit[1]
 
 
@@ -72,7 +74,7 @@ def resolve_image(data_dir: str | Path, region: str, relpath: str) -> Path | Non
         if plain is not None:
             return Path(plain)
     # A link on the way (it must stay inside the folder), or nothing there: resolve it all.
-    root = (Path(data_dir) / region / "panos").resolve()
+    root = RegionPaths.of(region, data_dir).panos_dir.resolve()
     try:
         target = (root / rel).resolve(strict=True)
     except (OSError, RuntimeError):

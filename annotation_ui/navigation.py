@@ -26,6 +26,7 @@ import pandas as pd
 from navigation.env import GraphEnv, State
 from navigation.evaluate import score_episode
 from navigation.graph import Graph
+from pipeline.artifacts import RegionPaths
 
 N_MOVES = 8
 STOP = 8
@@ -128,8 +129,8 @@ _LOCK = threading.Lock()
 
 def region_graph(data_dir: str | Path, region: str) -> RegionGraph:
     """Load ``data/<region>/graph`` once per process (reloaded when the files change)."""
-    g = Path(data_dir) / region / "graph"
-    nodes_path, edges_path = g / "nodes.parquet", g / "edges.parquet"
+    paths = RegionPaths.of(region, data_dir)
+    g, nodes_path, edges_path = paths.graph_dir, paths.nodes, paths.edges
     if not nodes_path.exists() or not edges_path.exists():
         msg = f"Region {region!r} has no graph ({str(g)!r}); run the graph stage before publishing follow tasks."
         raise GraphMissingError(msg)

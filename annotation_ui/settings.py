@@ -13,6 +13,7 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
+from pipeline.artifacts import RegionPaths
 from pipeline.config import DATA_DIR as _PIPELINE_DATA_DIR
 
 from .importer import REGION_RE
@@ -202,7 +203,7 @@ def env_overrides(environ: dict[str, str] | None = None) -> dict[str, object]:
 
 def default_database_url(data_dir: str | Path, region: str) -> str:
     """Return the embedded SQLite URL ``data/<region>/crowd/annotations.db``."""
-    path = Path(data_dir) / region / "crowd" / "annotations.db"
+    path = RegionPaths.of(region, data_dir).app_db
     return f"sqlite:///{path}"
 
 

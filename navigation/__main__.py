@@ -9,7 +9,7 @@ import argparse
 import logging
 import sys
 
-from . import evaluate
+from .cli import evaluate
 from .errors import NavigationError
 
 #: Libraries that log their own timings at INFO; the CLI keeps them to warnings.

@@ -52,6 +52,7 @@ from . import _navkernels as K
 from .errors import ConfigError
 from .graph import Graph
 from .memory import render_memory, xy_from_latlon
+from .options import MODES, NO_ROAD
 from .projection import four_views, roll_to_heading
 from .release import Release, load_release
 
@@ -60,8 +61,6 @@ STOP = 8
 ACTION_NAMES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW", "stop")
 RELATIVE_ACTION_NAMES = ("ahead", "ahead-right", "right", "back-right", "back", "back-left", "left", "ahead-left",
                          "stop")
-MODES = ("relative", "absolute")
-NO_ROAD = ("nearest", "stay")
 
 
 def action_from_bearing(bearing_deg) -> np.ndarray | int:

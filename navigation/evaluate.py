@@ -77,17 +77,14 @@ import numpy as np
 from core.io import atomic_path, read_jsonl, write_json
 
 from . import _navkernels as K
-from .env import MODES, NO_ROAD, STOP, GraphEnv, State, default_max_actions, random_walk_key, random_walks
+from .env import STOP, GraphEnv, State, default_max_actions, random_walk_key, random_walks
 from .errors import ConfigError, InputFileError
 from .graph import Graph
+from .options import DEFAULT_EXTRA, DEFAULT_THRESHOLD_M, LEVEL_KEYS, SPLIT_CHOICES
 from .release import Release, load_release, panoid_nodes
 
 log = logging.getLogger(__name__)
 
-DEFAULT_EXTRA = 0.3
-DEFAULT_THRESHOLD_M = 100.0
-LEVEL_KEYS = ("1", "2", "3", "4", "all")
-SPLIT_CHOICES = ("train", "val", "test", "all")
 #: The figure's x axes: extra trajectory length (0-300%) and the destination threshold.
 SWEEP_EXTRA = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0)
 SWEEP_THRESHOLD_M = (10.0, 25.0, 50.0, 75.0, 100.0, 150.0, 200.0, 250.0, 300.0)
@@ -706,33 +703,8 @@ def per_episode(scores: Scores, pairs, repeats, *, extra: float | None, threshol
 # --------------------------------------------------------------------------- the stage
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--release", type=Path, required=True, help="release folder (data/<region>/release/<version>)")
-    src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--predictions", type=Path, help='R2R-style JSON list (or JSONL) of {"instr_id", "trajectory"}')
-    src.add_argument("--baseline", choices=["random", "oracle"], help="score a baseline instead of a file")
-    parser.add_argument("--split", default="test", choices=SPLIT_CHOICES, help="split to score (default test)")
-    parser.add_argument("--level", default=None, choices=LEVEL_KEYS,
-                        help="difficulty level (landmarks); default: each of 1-4 and All")
-    parser.add_argument("--extra", type=float, default=DEFAULT_EXTRA,
-                        help="extra trajectory length allowed over the ground truth (default 0.3 = 30%%)")
-    parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD_M,
-                        help="destination threshold for success, metres (default 100)")
-    parser.add_argument("--mode", default="relative", choices=MODES,
-                        help="action directions for 'actions' and the random walk (default relative)")
-    parser.add_argument("--no-road", default="nearest", choices=NO_ROAD,
-                        help="when no road lies in an action's sector: take the nearest road, or stay")
-    parser.add_argument("--seed", type=int, default=0, help="random baseline seed (default 0)")
-    parser.add_argument("--repeats", type=int, default=1, help="random baseline: walks per episode, averaged")
-    parser.add_argument("--only-submitted", action="store_true",
-                        help="score only the episodes the predictions give (default: a missing one is a failure)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="write the metrics as JSON here (with per-episode results)")
-    parser.add_argument("--plots", type=Path, default=None,
-                        help="folder for the figure (default: beside --out as <out>.png)")
-
-
 def run(args: argparse.Namespace) -> int:
+    """Score what ``args`` asks for (the options of :mod:`navigation.cli.evaluate`) and print the table."""
     problems = []
     if not args.extra >= 0:
         problems.append(f"--extra must be >= 0 (0.3 = 30% longer than the ground truth), got {args.extra!r}")

@@ -30,7 +30,7 @@ STAGES: list[tuple[str, str, str]] = [
     ("landmarks", "pipeline.cli.landmarks", "choose 3 landmarks per route with the submodular objective"),
     ("curate", "pipeline.cli.curate", "clean and spell-check descriptions, flag guideline breaches"),
     ("export", "pipeline.cli.export", "write the versioned dataset release"),
-    ("evaluate", "navigation.evaluate",
+    ("evaluate", "navigation.cli.evaluate",
      "score navigation predictions or a baseline: SPL, NE, steps, SR, TC, SPD, SED, nDTW, SDTW"),
 ]
 

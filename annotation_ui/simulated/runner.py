@@ -39,6 +39,7 @@ import sqlalchemy as sa
 from werkzeug.serving import make_server
 
 from core.io import read_jsonl, write_jsonl
+from pipeline.artifacts import RegionPaths
 from pipeline.config import DATA_DIR
 
 from .. import create_app, importer
@@ -264,8 +265,8 @@ def run(args: argparse.Namespace) -> int:
     """Run what ``python -m annotation_ui.simulated`` asked for (``__main__.add_arguments``); return the exit code."""
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     root = Path(args.data_dir) if args.data_dir else DATA_DIR
-    region = root / args.region
-    out = Path(args.out) if args.out else region / "crowd"
+    region = RegionPaths.of(args.region, root)
+    out = Path(args.out) if args.out else region.crowd_dir
     if args.through_app:
         try:
             return crowd_pass_through_app(args.region, out, n_workers=args.n_workers, seed=args.seed,
@@ -275,20 +276,20 @@ def run(args: argparse.Namespace) -> int:
             return 2
     if args.base_url:
         caps = {k: v for k, v in (("rank", args.max_rank), ("describe", args.max_describe)) if v is not None}
-        has_graph = (region / "graph" / "nodes.parquet").exists()
+        has_graph = region.nodes.exists()
         try:
             summary = run_simulated_crowd(args.base_url, n_workers=args.n_workers, seed=args.seed,
                                           secret=read_app_secret(root),
-                                          graph_dir=(region / "graph") if has_graph else None, max_tasks=caps)
+                                          graph_dir=region.graph_dir if has_graph else None, max_tasks=caps)
         except (ValueError, FileNotFoundError, CrowdHTTPError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         print(json.dumps(summary, indent=2))
         return 0 if not summary["errors"] else 1
     try:
-        routes = read_jsonl(region / "routes.jsonl")
-        landmarks = read_jsonl(region / "landmarks.jsonl")
-        records = simulated_records(routes, landmarks, region / "graph", seed=args.seed,
+        routes = read_jsonl(region.routes)
+        landmarks = read_jsonl(region.landmarks)
+        records = simulated_records(routes, landmarks, region.graph_dir, seed=args.seed,
                                     workers_per_route=args.workers_per_route, n_workers=args.n_workers)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -324,8 +325,8 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
     base = f"http://127.0.0.1:{server.server_port}"
     follow = {"stored": 0, "wrong_turns": 0, "errors": []}
     try:
-        graph = Path(app.config["DATA_DIR"]) / region / "graph"
-        has_graph = (graph / "nodes.parquet").exists()
+        paths = RegionPaths.of(region, app.config["DATA_DIR"])
+        graph, has_graph = paths.graph_dir, paths.nodes.exists()
         summary = run_simulated_crowd(base, n_workers=n_workers, seed=seed, secret=app.config["SECRET_KEY"],
                                       graph_dir=graph if has_graph else None, kinds=("describe",), parallel=2)
         if followers > 0 and has_graph and not summary["errors"]:

@@ -69,10 +69,20 @@ def test_navigation_cli_evaluate_is_the_pipeline_stage():
     from navigation.__main__ import build_parser
 
     args = build_parser().parse_args(["evaluate", "--release", "x", "--baseline", "random"])
-    assert args._run.__module__ == "navigation.evaluate"
+    assert args._run.__module__ == "navigation.cli.evaluate"
     from pipeline.__main__ import STAGES
 
-    assert ("evaluate", "navigation.evaluate") in [(s, m) for s, m, _ in STAGES]
+    assert ("evaluate", "navigation.cli.evaluate") in [(s, m) for s, m, _ in STAGES]
+
+
+def test_the_evaluate_options_load_without_numba_or_the_evaluator():
+    code = ("import sys, argparse\n"
+            "from navigation.cli import evaluate\n"
+            "evaluate.add_arguments(argparse.ArgumentParser())\n"
+            "print(' '.join(m for m in ('numba', 'numpy', 'navigation.evaluate') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         check=True)
+    assert out.stdout.split() == []
 
 
 def test_navigation_cli_turns_a_bad_release_into_one_line_and_status_2(tmp_path, capsys):

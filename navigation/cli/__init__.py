@@ -1,0 +1,1 @@
+"""Light command-line modules: options only; the implementation is imported when a command runs."""
