@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import itertools
 import threading
-from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,28 +45,6 @@ class Move:
     moved: bool
 
 
-class EdgeLengths(Mapping):
-    """``(u, v) -> length_m`` of every edge of a :class:`navigation.graph.Graph`: a view of its CSR arrays, no copy."""
-
-    def __init__(self, graph: Graph):
-        self._graph = graph
-
-    def __getitem__(self, edge: tuple[int, int]) -> float:
-        a, b = (int(x) for x in edge)
-        g = self._graph
-        k = g.edge_index(a, b) if 0 <= a < g.n and 0 <= b < g.n else -1
-        if k < 0:
-            raise KeyError(edge)
-        return float(g.weights[k])
-
-    def __iter__(self) -> Iterator[tuple[int, int]]:
-        g = self._graph
-        return zip(np.repeat(np.arange(g.n), np.diff(g.indptr)).tolist(), g.indices.tolist())
-
-    def __len__(self) -> int:
-        return int(self._graph.indices.size)
-
-
 class RegionGraph:
     """A region's directed street graph: stepping, road bearings, lengths and scoring.
 
@@ -82,8 +59,6 @@ class RegionGraph:
         #: Node coordinates, indexed by node id.
         self.lat, self.lon = self.graph.lat, self.graph.lon
         self.n_nodes = self.graph.n
-        #: ``(u, v) -> length_m`` of every edge.
-        self.length = EdgeLengths(self.graph)
 
     def has_node(self, node: int) -> bool:
         return 0 <= int(node) < self.n_nodes
@@ -116,7 +91,11 @@ class RegionGraph:
 
     def path_length(self, nodes: list[int]) -> float:
         """Return the length in metres of a node path; a stay or a step that is no edge adds nothing."""
-        return float(sum(self.length.get((a, b), 0.0) for a, b in itertools.pairwise(nodes) if a != b))
+        g, total = self.graph, 0.0
+        for a, b in itertools.pairwise(int(x) for x in nodes):
+            k = g.edge_index(a, b) if a != b and self.has_node(a) and self.has_node(b) else -1
+            total += float(g.weights[k]) if k >= 0 else 0.0
+        return total
 
     def score(self, gold: list[int], pred: list[int], *, threshold_m: float = 100.0, extra: float = 0.3) -> dict:
         """Score one walk with ``navigation.evaluate`` (the metrics the models are scored with)."""

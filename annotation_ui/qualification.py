@@ -103,15 +103,26 @@ def _own_attempt(qid: str) -> QualificationAttempt:
     return att
 
 
+#: The page of each stage of an attempt: the ranking pairs, the route description, the result.
+_STAGE_PAGE = {"ranking": "worker.qualify", "route": "worker.qualify_route",
+               "passed": "worker.qualify_result", "failed": "worker.qualify_result"}
+
+
+def _attempt_at(qid: str, stage: str):
+    """The worker's attempt ``qid``, and a redirect to its stage's page when that stage is not ``stage`` (else None)."""
+    tickets.not_blocked()
+    att = _own_attempt(qid)
+    if att.status != stage:
+        return att, redirect(url_for(_STAGE_PAGE[att.status], qid=att.id), 303)
+    return att, None
+
+
 @tickets.bp.route("/qualify/<qid>", methods=["GET", "POST"])
 def qualify(qid: str):
-    tickets.not_blocked()
+    att, elsewhere = _attempt_at(qid, "ranking")
+    if elsewhere:
+        return elsewhere
     s = db.session()
-    att = _own_attempt(qid)
-    if att.status in ("passed", "failed"):
-        return redirect(url_for("worker.qualify_result", qid=att.id), 303)
-    if att.status == "route":
-        return redirect(url_for("worker.qualify_route", qid=att.id), 303)
     items = [s.get(Item, i) for i in att.rank_answers["pairs"]]
     csrf = security.csrf_token("qual", att.id, g.worker.id)
     if request.method == "GET":
@@ -145,13 +156,10 @@ def qualify(qid: str):
 
 @tickets.bp.route("/qualify/<qid>/route", methods=["GET", "POST"])
 def qualify_route(qid: str):
-    tickets.not_blocked()
+    att, elsewhere = _attempt_at(qid, "route")
+    if elsewhere:
+        return elsewhere
     s = db.session()
-    att = _own_attempt(qid)
-    if att.status in ("passed", "failed"):
-        return redirect(url_for("worker.qualify_result", qid=att.id), 303)
-    if att.status == "ranking":
-        return redirect(url_for("worker.qualify", qid=att.id), 303)
     item_id = (att.route_answers or {}).get("item_id")
     item = s.get(Item, item_id) if item_id else None
     csrf = security.csrf_token("qual", att.id, g.worker.id)

@@ -98,8 +98,8 @@ class SimFollower(SimWorker):
                 return hop
             if d > dist.get(u, float("inf")) or d > 2000:
                 continue
-            for v, _ in self.graph.roads(u):
-                nd = d + self.graph.length.get((u, v), 0.0)
+            for v, _, length_m in self.graph.graph.out_edges(u):
+                nd = d + length_m
                 if nd < dist.get(v, float("inf")):
                     dist[v], prev[v] = nd, u
                     heapq.heappush(heap, (nd, v))
