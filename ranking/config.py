@@ -39,6 +39,14 @@ class PairsConfig:
     gold_n: int = 8  # OSM-contrast gold pairs for the qualification test (0: none)
     gold_near_m: float = 25.0  # a "rich" view sees a named POI this close...
     gold_far_m: float = 60.0  # ...a "plain" view sees no POI this close
+    # 0: independent pairs. k >= 2: pairs come in groups of k views, every admissible pair within
+    # a group; the trainer scores each view of a group once per step, for all its pairs.
+    group_size: int = 0
+
+    def __post_init__(self):
+        if self.group_size < 0 or self.group_size == 1:
+            msg = f"[pairs] group_size must be 0 (independent pairs) or at least 2, got {self.group_size!r}."
+            raise ConfigError(msg)
 
 
 @dataclass(frozen=True)
@@ -121,7 +129,9 @@ class TrainConfig:
     lr: float = 2e-3  # Adam
     lr_schedule: str = "cosine"  # cosine (to 5% by the last epoch) | constant
     weight_decay: float = 0.0
-    val_fraction: float = 0.2  # of pairs
+    val_fraction: float = 0.2  # of pairs (split = "pair") or of views (split = "view")
+    split: str = "pair"  # pair: hold out pairs | view: hold out whole blocks of views (ranking.holdout)
+    split_block_m: float = 100.0  # the block side for split = "view"
     patience: int = 4  # epochs without a better validation accuracy before stopping
     seed: int = 0
     flip: bool = True  # random horizontal flips (a mirrored street is as good a landmark)
@@ -141,6 +151,10 @@ class TrainConfig:
             problems.append(f"lr_schedule must be cosine or constant, got {self.lr_schedule!r}")
         if self.device not in {"auto", "cpu", "cuda"}:
             problems.append(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.split not in {"pair", "view"}:
+            problems.append(f"split must be pair or view, got {self.split!r}")
+        if not self.split_block_m > 0:
+            problems.append(f"split_block_m must be positive, got {self.split_block_m!r}")
         if problems:
             msg = "ranker training: " + "; ".join(problems) + "."
             raise ConfigError(msg)

@@ -23,6 +23,9 @@ A simulated worker prefers the image of higher salience, except that:
   probability ``tie_rate``;
 - otherwise, with probability ``noise``, it answers the other image (a flip).
 
+A task's ``group`` (``[pairs] group_size``) is copied into its judgements, so
+the trainer can score a group's views once per step.
+
 Time on task is log-normal with a median of 5 s (the paper's pace for one
 comparison), clipped to [1, 30] s. Timestamps start at a fixed date so the
 output is deterministic for a seed.
@@ -163,6 +166,7 @@ def simulate_judgements(tasks: list[dict], panos_dirs: dict[str, Path], cfg: Cro
                 "created_at": _timestamp(clock[wid]),
                 "review": "approved", "source": "simulated",
                 "region": t.get("region"), "unit": t.get("unit", "front"),
+                **({"group": t["group"]} if t.get("group") is not None else {}),
             })
     return out
 

@@ -7,8 +7,15 @@ crowd's) and the panos folder(s) its images live in. Output in ``--out``:
 
 - Rejected judgements (``review = rejected``) are dropped; ties are excluded
   from the loss and counted in the report.
-- The train/validation split is by pair (seeded), so no pair's judgements sit
-  on both sides; accuracy is pairwise agreement on held-out pairs (chance 0.5).
+- The train/validation split is by pair (seeded, ``split = "pair"``), so no
+  pair's judgements sit on both sides, or by view (``split = "view"``): whole
+  city blocks of views are held out (``ranking.holdout``), a held-out pair has
+  both views there, a training pair neither, and a pair across the line is
+  dropped (counted). Accuracy is pairwise agreement on held-out pairs (chance 0.5);
+  ``n_val_images_in_training`` says how many held-out views training also saw.
+- Judgements that all carry a ``group`` (``[pairs] group_size``) are trained on a
+  few whole groups per step, each image scored once for all its pairs in the
+  step (the same shared-weight Siamese loss, fewer forward passes).
 - Early stopping keeps the epoch of best validation accuracy.
 - The run is seeded and deterministic on one device: fixed seeds,
   ``torch.use_deterministic_algorithms``, batches drawn in the main process
@@ -38,6 +45,7 @@ from pipeline.config import REGIONS_DIR, dataclass_from_section, load_region
 from ._data import load_image_cache, load_index, quiet, region_of
 from ._errors import NoJudgementsError, UnknownImagesError
 from .config import RankerConfig, TrainConfig
+from .holdout import Holdout, held_out_views
 from .model import build_model, huber_rank_loss, load_checkpoint, pick_device, save_checkpoint
 from .score import scores_for
 
@@ -154,6 +162,7 @@ class TrainingPairs:
     neg: Any  # ...and the others
     val_pos: Any  # int64 (V,): the held-out pairs, likewise
     val_neg: Any
+    groups: Any = None  # int64 (P,): each training pair's group (0..G-1), or None: independent pairs
 
 
 class _Deterministic:
@@ -232,11 +241,19 @@ class _Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda k: _lr_factor(k, total_steps, cfg.lr_schedule))
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.images = data.images.to(device) if device.type == "cuda" else data.images
+        self.margin = model_cfg.margin
+        self.group_rows = None
+        if data.groups is not None and len(data.groups):
+            order = torch.argsort(data.groups, stable=True)
+            counts = torch.bincount(data.groups).tolist()
+            self.group_rows = [rows for rows in order.split(counts) if len(rows)]
 
     def epoch(self) -> tuple[float, int]:
         """Run one epoch over the training pairs in a seeded order; return (summed loss, pairs seen)."""
         import torch
 
+        if self.group_rows is not None:
+            return self._group_epoch()
         cfg, images, pos, neg = self.cfg, self.images, self.data.pos, self.data.neg
         self.model.train()
         perm = torch.randperm(len(pos), generator=self.gen)
@@ -256,6 +273,43 @@ class _Trainer:
             total += loss.item() * len(b)
             steps += len(b)
         return total, steps
+
+    def _group_epoch(self) -> tuple[float, int]:
+        """One epoch over whole groups in a seeded order, about ``batch_size`` pairs per step."""
+        import torch
+
+        self.model.train()
+        total, steps, batch, n_in = 0.0, 0, [], 0
+        for g in torch.randperm(len(self.group_rows), generator=self.gen).tolist():
+            batch.append(self.group_rows[g])
+            n_in += len(self.group_rows[g])
+            if n_in >= self.cfg.batch_size:
+                total += self._group_step(torch.cat(batch))
+                steps += n_in
+                batch, n_in = [], 0
+        if batch:
+            total += self._group_step(torch.cat(batch))
+            steps += n_in
+        return total, steps
+
+    def _group_step(self, rows) -> float:
+        """One optimiser step on training pairs ``rows``, each distinct image scored once; return loss x pairs."""
+        import torch
+
+        p, n = self.data.pos[rows], self.data.neg[rows]
+        uniq, inv = torch.unique(torch.cat([p, n]), return_inverse=True)
+        x = self.images[uniq.to(self.images.device)]
+        if self.cfg.flip:
+            f = torch.rand(len(uniq), generator=self.gen) < 0.5
+            x = torch.where(f.view(-1, 1, 1, 1).to(x.device), x.flip(-1), x)
+        s, _ = self.model(x.to(self.device, non_blocking=True))  # (U,): one score per distinct image
+        inv = inv.to(s.device)
+        loss = huber_rank_loss(s[inv[:len(rows)]], s[inv[len(rows):]], self.delta, margin=self.margin)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.sched.step()
+        return loss.item() * len(rows)
 
     def evaluate(self, pos, neg) -> tuple[float, float]:
         """Return (pairwise accuracy, mean Huber rank loss) of ``pos[k]`` over ``neg[k]``; score each image once."""
@@ -375,21 +429,52 @@ def write_curve(path: str | Path, history: list[dict], *, best_epoch: int, title
     plt.close(fig)
 
 
-def _decided_rows(judgements: list[dict], loc_a: list, loc_b: list, slot: dict, val_ids: set[str]):
-    """Split the judgements by pair into train / val (winner slot, loser slot) rows; count ties and pairs."""
+def _decided_rows(judgements: list[dict], loc_a: list, loc_b: list, slot: dict, sides: list[str]):
+    """Split the judgements into train / val (winner slot, loser slot) rows by ``sides``; count ties and pairs.
+
+    ``sides[k]`` is ``train``, ``val`` or ``cross`` (a pair across a split by view: counted, not used).
+    Also return, per training row, the judgement's group key (None where it has none).
+    """
     rows = {"train": ([], []), "val": ([], [])}
-    ties = {"train": 0, "val": 0}
-    pairs = {"train": set(), "val": set()}
-    for j, la, lb in zip(judgements, loc_a, loc_b):
-        side = "val" if j["pair_id"] in val_ids else "train"
+    ties = {"train": 0, "val": 0, "cross": 0}
+    pairs = {"train": set(), "val": set(), "cross": set()}
+    groups = []
+    for j, la, lb, side in zip(judgements, loc_a, loc_b, sides):
         pairs[side].add(j["pair_id"])
-        if j["winner"] == "tie":
-            ties[side] += 1  # excluded from the loss and the accuracy
+        if j["winner"] == "tie" or side == "cross":
+            ties[side] += j["winner"] == "tie"  # excluded from the loss and the accuracy
             continue
         win, lose = (la, lb) if j["winner"] == "a" else (lb, la)
         rows[side][0].append(slot[win])
         rows[side][1].append(slot[lose])
-    return rows, ties, pairs
+        if side == "train":
+            groups.append(None if j.get("group") is None else (j.get("region"), j["group"]))
+    return rows, ties, pairs, groups
+
+
+def _sides(judgements: list[dict], loc_a: list, loc_b: list, indexes: list, cfg: TrainConfig) -> list[str]:
+    """Return ``train``, ``val`` or ``cross`` per judgement: by pair (seeded) or by held-out view blocks."""
+    holdout = Holdout.of(cfg)
+    if holdout is None:
+        val_ids = split_pairs([j["pair_id"] for j in judgements], cfg.val_fraction, cfg.seed)
+        return ["val" if j["pair_id"] in val_ids else "train" for j in judgements]
+    held = [held_out_views(ix["lat"].to_numpy(float), ix["lon"].to_numpy(float), holdout,
+                           what=f"the panos index of {ix['region'].iat[0]!r}") for ix in indexes]
+    out = []
+    for (ka, ra), (kb, rb) in zip(loc_a, loc_b):
+        va, vb = bool(held[ka][ra]), bool(held[kb][rb])
+        out.append("val" if va and vb else "train" if not (va or vb) else "cross")
+    return out
+
+
+def _group_tensor(keys: list):
+    """Return int64 group numbers for the training rows' group keys, or None unless every row has one."""
+    import torch
+
+    if not keys or any(k is None for k in keys):
+        return None
+    number: dict = {}
+    return torch.tensor([number.setdefault(k, len(number)) for k in keys], dtype=torch.long)
 
 
 def _reviewed(judgements_path: str | Path, judgements: list[dict]) -> tuple[list[dict], int]:
@@ -444,15 +529,18 @@ def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], ou
     images = load_image_cache(paths, model_cfg.input_size, desc="loading judged images")
     dhash = data_hash(judgements_path, [sha256_file(p) for p in paths])
 
-    val_ids = split_pairs([j["pair_id"] for j in judgements], cfg.val_fraction, cfg.seed)
-    rows, ties, pairs = _decided_rows(judgements, loc_a, loc_b, slot, val_ids)
+    sides = _sides(judgements, loc_a, loc_b, indexes, cfg)
+    rows, ties, pairs, group_keys = _decided_rows(judgements, loc_a, loc_b, slot, sides)
     if not rows["train"][0]:
         msg = (f"{str(judgements_path)!r} has no decided (non-tie) judgements on training pairs "
                f"({ties['train'] + ties['val']:,} ties); {HOW_TO_GET_JUDGEMENTS}.")
         raise NoJudgementsError(msg)
     t = {k: (torch.tensor(v[0], dtype=torch.long), torch.tensor(v[1], dtype=torch.long)) for k, v in rows.items()}
+    groups = _group_tensor(group_keys)
+    seen_in_training = set(rows["train"][0]) | set(rows["train"][1])
+    val_images = set(rows["val"][0]) | set(rows["val"][1])
 
-    model, report = fit_pairs(TrainingPairs(images, *t["train"], *t["val"]), model_cfg, cfg,
+    model, report = fit_pairs(TrainingPairs(images, *t["train"], *t["val"], groups=groups), model_cfg, cfg,
                               init_state=init_state, progress=progress)
     sources: dict[str, int] = {}
     for j in judgements:
@@ -460,15 +548,20 @@ def fit_from_files(judgements_path: str | Path, panos_dirs: list[str | Path], ou
     metrics = {
         "n_judgements": n_all,
         "n_rejected": rejected,
-        "n_ties": ties["train"] + ties["val"],
+        "n_ties": ties["train"] + ties["val"] + ties["cross"],
         "n_ties_train": ties["train"],
         "n_ties_val": ties["val"],
-        "n_pairs": len(pairs["train"]) + len(pairs["val"]),
+        "n_pairs": len(pairs["train"]) + len(pairs["val"]) + len(pairs["cross"]),
         "n_train_pairs": len(pairs["train"]),
         "n_val_pairs": len(pairs["val"]),
+        "n_cross_pairs": len(pairs["cross"]),
         "n_train_judgements": len(rows["train"][0]),
         "n_val_judgements": len(rows["val"][0]),
         "n_images": len(used),
+        "n_train_images": len(seen_in_training),
+        "n_val_images": len(val_images),
+        "n_val_images_in_training": len(val_images & seen_in_training),
+        "n_groups": 0 if groups is None else int(groups.max()) + 1,
         "chance_accuracy": 0.5,
         "sources": dict(sorted(sources.items())),
         "data_hash": dhash,
@@ -519,11 +612,15 @@ def run(args) -> int:
     metrics = fit_from_files(args.judgements, args.panos, args.out, model_cfg=model_cfg, cfg=cfg,
                              regions=regions, resume=args.resume, progress=progress)
     acc = metrics["val_accuracy"]
-    log.info("Trained the ranker on %s judgements of %s pairs (%s ties excluded): held-out pairwise accuracy %s "
-             "on %s pairs (chance 0.50), best epoch %d of %d -> %s",
+    held = (f"{metrics['n_val_judgements']:,} judgements of {metrics['n_val_images']:,} held-out views "
+            f"({metrics['n_cross_pairs']:,} pairs across the split unused)" if cfg.split == "view"
+            else f"{metrics['n_val_judgements']:,} judgements of held-out pairs")
+    log.info("Trained the ranker on %s judgements of %s pairs (%s ties excluded%s): held-out pairwise accuracy %s "
+             "on %s (chance 0.50), best epoch %d of %d, %.0f s -> %s",
              f"{metrics['n_train_judgements']:,}", f"{metrics['n_train_pairs']:,}", f"{metrics['n_ties']:,}",
-             "n/a" if acc is None else f"{acc:.3f}", f"{metrics['n_val_pairs']:,}",
-             metrics["best_epoch"], metrics["epochs_run"], args.out)
+             f"; {metrics['n_groups']:,} groups" if metrics["n_groups"] else "",
+             "n/a" if acc is None else f"{acc:.3f}", held,
+             metrics["best_epoch"], metrics["epochs_run"], metrics["timing"]["train_seconds"], args.out)
     if not args.no_score:
         for panos, region in zip(args.panos, regions):
             name = "scores.parquet" if len(args.panos) == 1 else f"scores_{region}.parquet"

@@ -6,7 +6,9 @@ and arrives on the app's ``simulated`` crowd platform
 everything it writes says ``source = "simulated"`` and ``platform = "simulated"``.
 It is never shown to real workers.
 
-- ``describer``: template route descriptions from OSM facts (``describe_route``);
+- ``describer``: route descriptions from OSM facts, in a worker's own words (``describe_route``);
+- ``scene``: what stands around a node, read from the region's graph (``load_facts``, ``things_near``);
+- ``wording``: a worker's writing habits and the phrase banks they draw from (``WorkerStyle``);
 - ``client``: the HTML-reading HTTP worker session (``SimWorker``, ``parse_page``);
 - ``follower``: the stand-in follower that walks follow tasks (``SimFollower``);
 - ``runner``: the crowd passes (``run_simulated_crowd``, ``run_simulated_followers``,

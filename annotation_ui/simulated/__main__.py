@@ -43,7 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` and run the simulated crowd; return the exit code (2: bad input, 1: workers hit errors)."""
+    """Parse ``argv`` and run the simulated crowd; return the exit code.
+
+    2: bad input; 1: the pass achieved nothing (no description stored, or no walk when followers were
+    asked for), or, over HTTP (``--base-url``), a worker hit an error. Every error is printed, one line each.
+    """
     p = argparse.ArgumentParser(prog="python -m annotation_ui.simulated", description=__doc__.splitlines()[0])
     add_arguments(p)
     args = p.parse_args(argv)

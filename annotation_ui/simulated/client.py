@@ -12,7 +12,6 @@ arrives on the ``simulated`` platform, so the app stores ``source = simulated``.
 
 from __future__ import annotations
 
-import hashlib
 import html
 import http.client
 import io
@@ -31,6 +30,7 @@ from core.geo import haversine_m
 from ranking.simulate import CrowdConfig, salience
 
 from .describer import describe_route, metres
+from .wording import worker_seed
 
 
 class CrowdHTTPError(RuntimeError):
@@ -111,6 +111,13 @@ def find_form(page: Page, *, action_part: str | None = None, form_id: str | None
 
 _ROUTE_DATA_RE = re.compile(r'<script type="application/json" id="route-data">(.*?)</script>', re.S)
 _MEDIA_BASE_RE = re.compile(r'data-media-base="([^"]*)"')
+_QUAL_REASONS_RE = re.compile(r'<ul id="qual-reasons">(.*?)</ul>', re.S)
+_QUAL_FAILED_RE = re.compile(r'<div class="notice" id="qual-failed">.*?<ul>(.*?)</ul>', re.S)
+
+
+def _list_items(html_text: str) -> list[str]:
+    """The texts of the ``<li>`` items of a list's inner HTML."""
+    return [html.unescape(re.sub(r"<[^>]+>", "", x)).strip() for x in re.findall(r"<li>(.*?)</li>", html_text, re.S)]
 
 
 class SimWorker:
@@ -147,6 +154,8 @@ class SimWorker:
         self.replay_bad = 0
         self.ticket: str | None = None
         self.stored: dict[str, list[str]] = {"rank": [], "describe": []}
+        #: Why the last qualification attempt failed (the result page's list); empty when it passed.
+        self.qual_reasons: list[str] = []
         # Where the app sent the browser after the last answer, when that is the next task.
         self._next_task: dict[str, str] = {}
         self._conn: http.client.HTTPConnection | None = None
@@ -219,17 +228,26 @@ class SimWorker:
 
     def qualify(self) -> bool:
         """Take the qualification if the home page offers it; return True when the worker may work."""
-        page = parse_page(self.home().text)
+        home = self.home().text
+        page = parse_page(home)
         start = find_form(page, action_part="/qualify")
+        self.qual_reasons = []
         if start is None:
-            return True  # qualified already, or no qualification in this app
+            failed = _QUAL_FAILED_RE.search(home)
+            if failed is None:
+                return True  # qualified already, or no qualification in this app
+            # Failed before and waiting for a retry, or out of attempts: the home page says why.
+            self.qual_reasons = _list_items(failed.group(1)) or ["the qualification is closed to this worker"]
+            return False
         r = self._expect(self.request("POST", start["action"], form=start["fields"], label="qualify"), 302, 303,
                          what="starting the qualification")
         for _ in range(6):
             loc = r.location or ""
             if "/result" in loc:
                 res = self._expect(self.request("GET", loc, label="qualify"), 200, what="the qualification result")
-                return "qual-reasons" not in res.text
+                m = _QUAL_REASONS_RE.search(res.text)
+                self.qual_reasons = _list_items(m.group(1)) if m else []
+                return m is None
             page_r = self.request("GET", loc, label="qualify")
             hops = 0
             while page_r.status in (302, 303) and page_r.location and hops < 5:
@@ -255,6 +273,7 @@ class SimWorker:
                     fields[name] = self._choose_pair(page, name.split("_", 1)[-1], values)
             r = self._expect(self.request("POST", f["action"], form=fields, label="qualify"), 302, 303,
                              what="the qualification answers")
+        self.qual_reasons = ["the qualification did not reach its result page in 6 steps"]
         return False
 
     def take_task(self, kind: str, *, double_submit: bool = False) -> str:
@@ -381,7 +400,7 @@ class SimWorker:
         subs = route["sub_routes"]
         rec = {"route_id": route.get("route_id", ""), "nodes": [int(s["node"]) for s in steps],
                "headings_deg": [float(s.get("heading") or 0.0) for s in steps]}
-        seed = self.seed * 100_003 + int(hashlib.sha256(self.worker_id.encode()).hexdigest()[:8], 16)
+        seed = worker_seed(self.seed, self.worker_id)
         if self.graph_dir is not None:
             return describe_route(rec, {"sub_routes": subs}, self.graph_dir, seed=seed)
         # No graph at hand: distances from the page's own coordinates, no POIs.

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import hashlib
 import json
 import logging
 import os
@@ -51,6 +50,7 @@ from ..platforms.simulated import make_simulated_token
 from .client import CrowdHTTPError, SimWorker
 from .describer import describe_route
 from .follower import SimFollower
+from .wording import worker_seed
 
 log = logging.getLogger(__name__)
 
@@ -102,11 +102,15 @@ class Crowd:
         secret = self.secret or read_app_secret()
         lock = threading.Lock()
 
+        summary.setdefault("not_qualified", {})
+
         def each(i: int) -> None:
             w = make(i)
             try:
                 w.arrive(make_simulated_token(w.worker_id, secret), platform=SIMULATED_PLATFORM)
                 if not w.qualify():
+                    with lock:
+                        summary["not_qualified"][w.worker_id] = list(w.qual_reasons)
                     return
                 with lock:
                     summary["qualified"] += 1
@@ -116,6 +120,9 @@ class Crowd:
             except CrowdHTTPError as e:
                 with lock:
                     summary["errors"].append(str(e))
+            except (ValueError, KeyError, TypeError, OSError) as e:  # the worker's own answer failed: say so, go on
+                with lock:
+                    summary["errors"].append(f"Simulated worker {w.worker_id}: {type(e).__name__}: {e}")
             finally:
                 w.close()
 
@@ -125,7 +132,6 @@ class Crowd:
         else:
             with ThreadPoolExecutor(max_workers=self.parallel) as ex:
                 list(ex.map(each, range(self.n_workers)))
-        summary["errors"] = summary["errors"][:10]
         return summary
 
 
@@ -137,7 +143,8 @@ def run_simulated_crowd(base_url: str, *, n_workers: int, seed: int, kinds: Sequ
     ``fetch_media``, ``think``, ``parallel``, ``finish``). The workers arrive on the
     app's ``simulated`` platform, so the app stores them ``source = simulated``.
     ``max_tasks`` caps tasks per worker and kind (default: until the app has none left).
-    Returns counts: workers, qualified, stored per kind, lost, errors (first few messages).
+    Returns counts: workers, qualified, stored per kind, lost, errors (every message), and
+    not_qualified (each worker who did not qualify, with the reasons the app gave).
     """
     pool = Crowd(base_url, n_workers, seed, **crowd)
     caps = {k: (max_tasks or {}).get(k, 10**6) for k in kinds}
@@ -172,7 +179,7 @@ def run_simulated_followers(base_url: str, *, n_workers: int, seed: int, graph_d
 
     ``oracle`` and the ``p_*`` noise are :class:`~.follower.SimFollower`'s; the other
     keywords are :class:`Crowd`'s. Returns counts: workers, qualified, stored, lost,
-    wrong turns, errors (first few messages).
+    wrong turns, errors (every message), not_qualified (worker: reasons).
     """
     pool = Crowd(base_url, n_workers, seed, graph_dir=graph_dir, **crowd)
     summary = {"workers": n_workers, "qualified": 0, "stored": 0, "lost": 0, "wrong_turns": 0, "errors": []}
@@ -217,6 +224,13 @@ def app_oracle(app):
 
 
 # -- the direct writer (no app) ---------------------------------------------------------------
+def _route_workers(seed: int, route_id: str, k: int, n_workers: int) -> list[str]:
+    """``k`` distinct workers of the pool of ``n_workers`` for one route (as the app never gives one a route twice)."""
+    pool = [f"sim-{i + 1:03d}" for i in range(n_workers)]
+    random.Random(f"workers:{seed}:{route_id}").shuffle(pool)
+    return [pool[i % n_workers] for i in range(k)]
+
+
 def simulated_records(routes: Sequence[Mapping], landmarks: Sequence[Mapping], graph_dir: str | Path, *,
                       seed: int, workers_per_route: int = 3, n_workers: int = 10,
                       now: dt.datetime | None = None) -> list[dict]:
@@ -228,11 +242,8 @@ def simulated_records(routes: Sequence[Mapping], landmarks: Sequence[Mapping], g
         route = by_id.get(rec["route_id"])
         if route is None:
             continue
-        for k in range(workers_per_route):
-            wseed = seed * 1000 + k
-            pick = hashlib.sha256(f"{seed}:{rec['route_id']}:{k}".encode()).hexdigest()
-            worker = f"sim-{int(pick, 16) % n_workers + 1:03d}"
-            text = describe_route(route, rec, graph_dir, seed=wseed)
+        for k, worker in enumerate(_route_workers(seed, rec["route_id"], workers_per_route, n_workers)):
+            text = describe_route(route, rec, graph_dir, seed=worker_seed(seed, worker))
             rng = random.Random(f"times:{seed}:{rec['route_id']}:{k}")
             time_s = round(rng.uniform(120, 260), 1)
             submitted = now - dt.timedelta(seconds=len(out) * 7)
@@ -285,7 +296,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         print(json.dumps(summary, indent=2))
-        return 0 if not summary["errors"] else 1
+        _print_problems(summary["not_qualified"], summary["errors"])
+        return 0 if not summary["errors"] and sum(summary["stored"].values()) else 1
     try:
         routes = read_jsonl(region.routes)
         landmarks = read_jsonl(region.landmarks)
@@ -302,17 +314,23 @@ def run(args: argparse.Namespace) -> int:
 
 def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int, followers: int = 1,
                            follows_per_route: int | None = 1) -> int:
-    """Run the labelled simulated crowd through a real app on a local socket, then export.
+    """Run the labelled simulated crowd through a real app on a local socket, then export; return the exit code.
 
     The app uses the region's own database (``data/<region>/crowd/annotations.db``
     unless DATABASE_URL says otherwise), so `make serve` afterwards shows these
     submissions to the requester; this run alone switches the simulated crowd's
-    platform on (``SIMULATED_CROWD``). First the describers write every route; then,
-    with ``followers`` > 0, follow items are made from the stored descriptions
-    (the first ``follows_per_route`` of each route; None: all) and the simulated
-    followers walk them (never a route they described; no images fetched, to stay quick).
-    ``descriptions.jsonl``, ``follows.jsonl`` and ``follows_summary.json`` are
-    copied to ``out``: the ranking judgements of the demo come from ``simulate-rank``.
+    platform on (``SIMULATED_CROWD``). First the describers write every route,
+    each taking about its share (a crowd spreads over its workers; the rest is
+    mopped up after); then, with ``followers`` > 0, follow items are made from
+    the stored descriptions (the first ``follows_per_route`` of each route; None:
+    all) and the simulated followers walk them (never a route they described; no
+    images fetched, to stay quick). ``descriptions.jsonl``, ``follows.jsonl`` and
+    ``follows_summary.json`` are copied to ``out``: the ranking judgements of the
+    demo come from ``simulate-rank``.
+
+    Every error and every failed qualification is printed (one line each, to
+    stderr) and counted in the summary line. The exit code is 1 when the pass
+    achieved nothing: no description stored, or no walk when followers were asked for.
     """
     os.environ.setdefault("REGION", region)
     logging.getLogger("werkzeug").setLevel(logging.WARNING)  # one line per request is noise here
@@ -323,13 +341,19 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     base = f"http://127.0.0.1:{server.server_port}"
-    follow = {"stored": 0, "wrong_turns": 0, "errors": []}
+    follow = {"stored": 0, "wrong_turns": 0, "errors": [], "not_qualified": {}}
     try:
         paths = RegionPaths.of(region, app.config["DATA_DIR"])
         graph, has_graph = paths.graph_dir, paths.nodes.exists()
-        summary = run_simulated_crowd(base, n_workers=n_workers, seed=seed, secret=app.config["SECRET_KEY"],
-                                      graph_dir=graph if has_graph else None, kinds=("describe",), parallel=2)
-        if followers > 0 and has_graph and not summary["errors"]:
+        crowd = {"n_workers": n_workers, "seed": seed, "secret": app.config["SECRET_KEY"],
+                 "graph_dir": graph if has_graph else None, "kinds": ("describe",), "parallel": 2}
+        share = -(-_open_slots(app, "describe") // max(1, n_workers))
+        summary = run_simulated_crowd(base, max_tasks={"describe": share + 1}, **crowd)
+        if summary["qualified"] and _open_slots(app, "describe"):
+            rest = run_simulated_crowd(base, **crowd)
+            summary["stored"]["describe"] += rest["stored"]["describe"]
+            summary["errors"] += rest["errors"]
+        if followers > 0 and has_graph and summary["stored"]["describe"]:
             _publish_follows(app, region, followers=followers, per_route=follows_per_route)
             follow = run_simulated_followers(base, n_workers=n_workers, seed=seed, graph_dir=graph,
                                              oracle=app_oracle(app), secret=app.config["SECRET_KEY"], parallel=2,
@@ -338,19 +362,46 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
         server.shutdown()
         thread.join(timeout=10)
     errors = summary["errors"] + follow["errors"]
-    if errors:
-        msg = f"the simulated crowd hit errors in the app: {errors[:3]}"
-        raise CrowdHTTPError(msg)
-    counts = _export_to(app, region, out)
-    rows = [r for r in json.loads((out / "follows_summary.json").read_text())["rows"] if r["level"] == "all"]
+    _print_problems(summary["not_qualified"], errors)
+    stored = summary["stored"]["describe"]
+    counts = _export_to(app, region, out) if stored else {"descriptions": 0, "follows": 0}
+    rows = ([r for r in json.loads((out / "follows_summary.json").read_text())["rows"] if r["level"] == "all"]
+            if stored else [])
     row = "; ".join(f"{r['source']}: SPL {100 * r['spl']:.1f}%, NE {r['ne_m']:,.1f} m, SR {100 * r['success']:.1f}%"
                     for r in rows) or "no walks"
-    log.info("Simulated crowd pass through the app: %s workers qualified, %s route descriptions stored, %s walks "
-             "(%s wrong turns); exported %s descriptions and %s follows (source = simulated) -> %s; Human-row "
-             "stand-in: %s", f"{summary['qualified']:,}", f"{summary['stored']['describe']:,}",
-             f"{follow['stored']:,}", f"{follow['wrong_turns']:,}", f"{counts['descriptions']:,}",
+    log.info("Simulated crowd pass through the app: %s of %s workers qualified, %s route descriptions stored, %s walks "
+             "(%s wrong turns), %s errors; exported %s descriptions and %s follows (source = simulated) -> %s; "
+             "Human-row stand-in: %s", f"{summary['qualified']:,}", f"{n_workers:,}", f"{stored:,}",
+             f"{follow['stored']:,}", f"{follow['wrong_turns']:,}", f"{len(errors):,}", f"{counts['descriptions']:,}",
              f"{counts['follows']:,}", out, row)
+    if not stored:
+        print(f"error: the simulated crowd stored no route description ({summary['qualified']:,} of {n_workers:,} "
+              f"workers qualified, {len(errors):,} errors, printed above).", file=sys.stderr)
+        return 1
+    if followers > 0 and has_graph and not follow["stored"]:
+        print(f"error: the simulated followers walked no description ({follow.get('qualified', 0):,} of "
+              f"{n_workers:,} qualified; a follower never walks a route it described, so at least two describers "
+              f"must qualify; {len(errors):,} errors, printed above).", file=sys.stderr)
+        return 1
     return 0
+
+
+def _print_problems(not_qualified: Mapping[str, list[str]], errors: Sequence[str]) -> None:
+    """One line on stderr per worker who did not qualify (with the app's reasons) and per error."""
+    for wid, reasons in sorted(not_qualified.items()):
+        print(f"simulated crowd: {wid} did not qualify: {' '.join(reasons) or 'no reason given'}", file=sys.stderr)
+    for e in errors:
+        print(f"simulated crowd error: {e}", file=sys.stderr)
+
+
+def _open_slots(app, kind: str) -> int:
+    """How many slots of ``kind`` are still open in the app's database."""
+    s = app.extensions["t2n_db"]["sessionmaker"]()
+    try:
+        return int(s.scalar(sa.select(sa.func.count()).select_from(Assignment)
+                            .where(Assignment.kind == kind, Assignment.status == "open")) or 0)
+    finally:
+        s.close()
 
 
 def _import_once(app, region: str) -> None:

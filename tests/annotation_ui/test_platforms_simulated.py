@@ -132,3 +132,53 @@ def test_the_app_takes_the_simulated_crowd_only_when_switched_on(tmp_path):
         assert status == 403 and _worker(on, "selfhosted:sim-004") is None
     finally:
         on.extensions["t2n_db"]["engine"].dispose()
+
+
+# -- a crowd pass says what went wrong ----------------------------------------------------------
+def _crowd_pass(tmp_path, monkeypatch, *, gold: bool, n_workers: int = 4):
+    from app_helpers import REGION, build_region
+
+    from annotation_ui.simulated import __main__ as simulate
+
+    data = tmp_path / "data"
+    build_region(data, gold=gold)
+    for k, v in {"TALK2NAV_DATA": str(data), "ANNOTATION_UI_INSTANCE": str(tmp_path / "instance"),
+                 "SECRET_KEY": "test-secret-for-the-crowd-pass", "DATABASE_URL": f"sqlite:///{tmp_path / 'app.db'}",
+                 "REGION": REGION}.items():
+        monkeypatch.setenv(k, v)
+    return simulate.main(["--region", REGION, "--data-dir", str(data), "--through-app", "--out",
+                          str(tmp_path / "crowd"), "--n-workers", str(n_workers)])
+
+
+def test_a_pass_in_which_nobody_qualifies_says_why_and_fails(tmp_path, monkeypatch, capsys):
+    """Workers who cannot tell the gold pairs apart: each one's reasons, one line each, then exit 1."""
+    from annotation_ui.simulated.client import SimWorker
+
+    monkeypatch.setattr(SimWorker, "_choose_pair", lambda self, page, item_id, values: "tie")
+    assert _crowd_pass(tmp_path, monkeypatch, gold=True) == 1
+    err = capsys.readouterr().err.splitlines()
+    refused = [line for line in err if " did not qualify: " in line]
+    assert len(refused) == 4 and all("In the comparison part, 0 of " in line for line in refused), err
+    assert err[-1].startswith("error: the simulated crowd stored no route description (0 of 4 workers qualified")
+    assert not (tmp_path / "crowd" / "descriptions.jsonl").exists()
+
+
+def test_a_pass_prints_every_error_and_goes_on(tmp_path, monkeypatch, capsys):
+    """One worker whose answers fail: its error is printed and counted, the others' work is exported."""
+    from annotation_ui.simulated.client import CrowdHTTPError, SimWorker
+
+    real = SimWorker._describe_fields
+
+    def flaky(self, html_text, fields):
+        if self.worker_id == "sim-002":
+            msg = f"Simulated worker {self.worker_id}: the route page went away"
+            raise CrowdHTTPError(msg)
+        return real(self, html_text, fields)
+
+    monkeypatch.setattr(SimWorker, "_describe_fields", flaky)
+    assert _crowd_pass(tmp_path, monkeypatch, gold=False, n_workers=5) == 0
+    captured = capsys.readouterr()
+    errors = [line for line in captured.err.splitlines() if line.startswith("simulated crowd error: ")]
+    # sim-002 fails in the describe pass, in the mop-up, and when it follows (its qualification route too).
+    assert errors and all("sim-002: the route page went away" in e for e in errors), captured.err
+    assert (tmp_path / "crowd" / "descriptions.jsonl").read_text().strip()

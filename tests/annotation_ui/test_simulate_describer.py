@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import geopandas as gpd
 import numpy as np
@@ -13,6 +14,7 @@ from shapely.geometry import Point, Polygon
 from annotation_ui.simulated import __main__ as simulate
 from annotation_ui.simulated.describer import colour_word, describe_route, metres
 from annotation_ui.simulated.runner import simulated_records
+from annotation_ui.simulated.wording import TYPOS, WorkerStyle, worker_seed
 
 LAT0, LON0 = 60.17, 24.94
 M_LAT = 1 / 111_195.0
@@ -76,35 +78,69 @@ LANDMARKS = {"route_id": "syn-0-00000", "landmarks": [10, 30, 39],
              "sub_routes": [list(range(0, 11)), list(range(10, 31)), list(range(30, 40)), list(range(39, 70))]}
 
 
+_UNIT_M = {"m": 1.0, "metres": 1.0, "meters": 1.0, "mtrs": 1.0, "yards": 1 / 1.094, "steps": 1 / 1.35}
+_DIST_RE = re.compile(r"(\d+) ?(m|metres|meters|mtrs|yards|steps)\b")
+
+
+def _metres_in(text: str) -> list[float]:
+    """The walked distances a text gives, back in metres."""
+    return [int(n) * _UNIT_M[u] for n, u in _DIST_RE.findall(text)]
+
+
 def test_describes_turns_distances_pois_and_colours(graph_dir, route):
-    out = describe_route(route, LANDMARKS, graph_dir, seed=0)
-    assert len(out["landmarks"]) == 4 and len(out["directions"]) == 4
-    d1, d2, d3, d4 = out["directions"]
-    assert "about 100 metres" in d1
-    assert "about 200 metres" in d2 and ("intersection" in d2 or "crossing" in d2)
-    assert "about 90 metres" in d3
-    # At the corner the route turns from north to east: a right turn, then 300 m to the destination.
-    assert "right" in d4 and "about 300 metres" in d4
-    # L3 (node 39, the corner) sees the café; L2 (node 30, 290 m north) the red, tall building.
-    assert "café Kahvila Aalto" in out["landmarks"][2]
-    assert "red" in out["landmarks"][1] and "tall" in out["landmarks"][1]
-    # The destination (node 69, x = 300 m) is next to the restaurant.
-    assert "restaurant Ravintola Kulma" in out["landmarks"][3]
+    """What the texts say is what the graph holds, whatever the worker's wording, over many workers."""
+    seen = {"cafe": 0, "red": 0, "restaurant": 0, "distances": 0}
+    for seed in range(30):
+        out = describe_route(route, LANDMARKS, graph_dir, seed=seed)
+        assert len(out["landmarks"]) == 4 and len(out["directions"]) == 4
+        # Sub-routes 1-3 walk 100, 200 and 90 m straight north; 4 turns right at the corner, then 300 m east.
+        for text, walked in zip(out["directions"], (100, 200, 90, 300)):
+            for d in _metres_in(text):
+                assert 0.6 * walked <= d <= 1.4 * walked, (text, walked)
+                seen["distances"] += 1
+        d1, d2, d3, d4 = (set(re.findall(r"\w+", t.casefold())) for t in out["directions"])
+        assert "right" in d4 and "left" not in d4, out["directions"][3]
+        assert not (d1 | d2 | d3) & {"left", "right"}, out["directions"]
+        lm1, lm2, lm3, lm4 = out["landmarks"]
+        # Only L2 (node 30) stands by the red building; only L3 (the corner, node 39) by the café.
+        assert "red" not in (lm1 + lm3 + lm4).casefold()
+        seen["red"] += "red" in lm2
+        seen["cafe"] += "Kahvila Aalto" in lm3 or "café" in lm3
+        # The destination (node 69, x = 300 m) is next to the restaurant.
+        seen["restaurant"] += "Ravintola Kulma" in lm4 or "restaurant" in lm4
+    assert seen["red"] >= 5 and seen["cafe"] >= 10 and seen["restaurant"] >= 10 and seen["distances"] >= 30, seen
 
 
 def test_never_uses_street_names(graph_dir, route):
-    for seed in range(20):
+    for seed in range(30):
         out = describe_route(route, LANDMARKS, graph_dir, seed=seed)
         for text in out["landmarks"] + out["directions"]:
             assert "testikatu" not in text.casefold() and "mallitie" not in text.casefold(), text
-            assert "Penkki" not in text  # benches are not landmarks
+            assert "Penkki" not in text  # nobody names a bench
 
 
 def test_deterministic_per_seed_with_variety(graph_dir, route):
     a = describe_route(route, LANDMARKS, graph_dir, seed=7)
     assert a == describe_route(route, LANDMARKS, graph_dir, seed=7)
     variants = {json.dumps(describe_route(route, LANDMARKS, graph_dir, seed=s)) for s in range(10)}
-    assert len(variants) >= 5
+    assert len(variants) == 10
+    # Ten workers describing one route: no two write the same long text (curation's duplicate flag).
+    texts = [t for s in range(10) for t in describe_route(route, LANDMARKS, graph_dir, seed=s)["landmarks"]]
+    long = [" ".join(re.findall(r"\w+", t.lower())) for t in texts if len(re.findall(r"\w+", t)) >= 8]
+    assert len(set(long)) >= 0.8 * len(long)
+
+
+def test_worker_styles_differ_and_typos_are_fixable():
+    """Each worker has habits of its own; its typos are ones the offline spell corrector undoes."""
+    from pipeline._spell import SymSpellCorrector
+
+    styles = [WorkerStyle.from_seed(worker_seed(0, f"sim-{i:03d}")) for i in range(1, 11)]
+    assert len({(s.unit, s.capitalise, s.full_stop, round(s.verbosity, 3)) for s in styles}) == 10
+    assert WorkerStyle.from_seed(5) == WorkerStyle.from_seed(5)
+    fix = SymSpellCorrector()
+    for word, typos in TYPOS.items():
+        for typo in typos:
+            assert fix.correct(f"go to the {typo} now")[0] == f"go to the {word} now", typo
 
 
 def test_landmark_positions_without_sub_routes(graph_dir, route):
@@ -116,9 +152,8 @@ def test_landmark_positions_without_sub_routes(graph_dir, route):
 
 def test_short_texts_and_trimmed_routes(graph_dir, route):
     for seed in range(10):
-        out = describe_route(route, LANDMARKS, graph_dir, seed=seed, max_chars=80)
-        assert all(len(t) <= 80 for t in out["landmarks"] + out["directions"])
-        assert all(t.endswith(".") for t in out["directions"]), out["directions"]
+        out = describe_route(route, LANDMARKS, graph_dir, seed=seed, max_chars=40)
+        assert all(3 <= len(t.split()) and len(t) <= 40 for t in out["landmarks"] + out["directions"]), out
     qual = describe_route(route, {"sub_routes": [[0, 10], [10, 30]]}, graph_dir, seed=0)
     assert len(qual["landmarks"]) == 2 and len(qual["directions"]) == 2
     with pytest.raises(ValueError, match="outside its 70 nodes"):
@@ -129,13 +164,15 @@ def test_passes_the_apps_text_checks(graph_dir, route):
     from annotation_ui import quality
 
     pats = quality.street_name_patterns(["Testikatu", "Mallitie"])
-    for seed in range(10):
+    for seed in range(30):
         out = describe_route(route, LANDMARKS, graph_dir, seed=seed)
         fields = [(f"landmark_{k}", f"landmark {k}", t) for k, t in enumerate(out["landmarks"], 1)]
         fields += [(f"direction_{k}", f"part {k}", t) for k, t in enumerate(out["directions"], 1)]
         assert quality.check_texts(fields, max_chars=300, min_words={"landmark": 2, "direction": 2}) == {}
         assert all(quality.mentions_direction(t) for t in out["directions"])
         assert not any(quality.street_names_in(t, pats) for _, _, t in fields)
+        texts = [quality.normalise(t) for _, _, t in fields]
+        assert len(set(texts)) == len(texts)  # every box its own text (the qualification checks it)
 
 
 def test_missing_graph(tmp_path, route):
@@ -340,3 +377,92 @@ def test_crowd_pass_through_the_app_exports_simulated_descriptions(tmp_path, mon
     # One stored submission per assignment, even though the pass ran through HTTP.
     assert len({r["assignment_id"] for r in recs}) == len(recs)
     assert not list(out.glob(".*tmp*"))
+
+
+# -- the bundled Helsinki extract, against the paper and the app's checks ------------------------
+#: Talk2Nav section 3.2.2 ("Statistics") and Table 1: mean words per landmark, local directional
+#: and navigational description.
+PAPER_WORDS = {"landmark": 8.0, "directional": 7.2, "navigational": 68.8}
+
+
+@pytest.fixture(scope="module")
+def helsinki(tmp_path_factory):
+    """The bundled Helsinki graph, 40 routes on it, and their landmarks.
+
+    The landmarks are the stage's own selector with the paper's weights; no panoramas are
+    rendered here, so the ranker's f3 is stood in for by a fixed random score per node.
+    """
+    import pyrosm
+
+    from core.geo import haversine_m
+    from pipeline.config import RoutesConfig, load_region
+    from pipeline.graph import CityGraph, graph_from_osm, write_graph
+    from pipeline.landmarks import LandmarksConfig, Skip, select_landmarks
+    from pipeline.osm import load_osm
+    from pipeline.routes import sample_routes
+
+    g = tmp_path_factory.mktemp("helsinki-crowd") / "graph"
+    ext = load_osm(pyrosm.get_data("helsinki_pbf", update=False))
+    write_graph(graph_from_osm(ext, load_region("helsinki").network, progress=False), ext, g, region="helsinki")
+    routes, _, _ = sample_routes(CityGraph.read(g), 40, settings=RoutesConfig(seed=3, max_length_m=1600.0),
+                                 region="helsinki", progress=False)
+    nodes = pd.read_parquet(g / "nodes.parquet").sort_values("node_id")
+    lat, lon, inter = nodes["lat"].to_numpy(), nodes["lon"].to_numpy(), nodes["is_intersection"].to_numpy()
+    score = np.random.default_rng(0).normal(size=len(nodes))
+    marks = []
+    for r in routes:
+        ns = np.asarray(r["nodes"])
+        cum = np.concatenate([[0.0], np.cumsum(haversine_m(lat[ns[:-1]], lon[ns[:-1]], lat[ns[1:]], lon[ns[1:]]))])
+        ids = [f"n{n}" for n in ns]
+        rec = select_landmarks(r["route_id"], ns.tolist(), ids, cum, inter[ns], {f"n{n}": score[n] for n in ns},
+                               LandmarksConfig())
+        if not isinstance(rec, Skip):
+            marks.append({"route_id": r["route_id"], "landmarks": rec["landmarks"], "sub_routes": rec["sub_routes"]})
+    assert len(marks) >= 30
+    return g, routes, marks
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_helsinki_text_reads_like_the_papers(helsinki, seed):
+    """Lengths within the paper's +-25 %, few cross-worker duplicates, no guideline flags, as curation sees them."""
+    from pipeline._spell import SymSpellCorrector, protected_vocabulary
+    from pipeline._stats import release_stats
+    from pipeline.curate import CurateConfig, curate_descriptions, region_names
+
+    g, routes, marks = helsinki
+    records = simulated_records(routes, marks, g, seed=seed, workers_per_route=3, n_workers=10)
+    streets, names = region_names(g)
+    protected = protected_vocabulary(names)
+    curated = curate_descriptions(records, streets=streets, protected=protected,
+                                  corrector=SymSpellCorrector(protected), config=CurateConfig(), progress=False)
+    lengths = release_stats([{"route_id": r["route_id"], "pano_ids": [], "instruction": r["instruction"],
+                              "segments": r["instruction"]["segments"]} for r in curated])["lengths"]
+    for kind, paper in PAPER_WORDS.items():
+        assert 0.75 * paper <= np.mean(lengths[kind]) <= 1.25 * paper, (kind, np.mean(lengths[kind]))
+    flagged = {k: sum(any(f["flag"] == k for f in r["flags"]) for r in curated)
+               for k in ("duplicate", "street_name", "empty", "short", "non_english")}
+    assert flagged["duplicate"] < 0.1 * len(curated), flagged
+    assert flagged["street_name"] == flagged["empty"] == flagged["short"] == 0, flagged
+    assert flagged["non_english"] <= 0.05 * len(curated), flagged
+    assert all(r["source"] == "simulated" and r["platform"] == "simulated" for r in curated)
+
+
+def test_helsinki_qualification_route_passes_the_reference_rules(helsinki):
+    """Every simulated worker's qualification description passes the app's rules (the gold pairs aside)."""
+    from annotation_ui import quality
+    from annotation_ui.importer import street_names_from_edges
+    from annotation_ui.qualification import qualification_reasons
+
+    g, routes, marks = helsinki
+    patterns = quality.street_name_patterns(street_names_from_edges(pd.read_parquet(g / "edges.parquet")))
+    by_id = {r["route_id"]: r for r in routes}
+    for rec in sorted(marks, key=lambda m: by_id[m["route_id"]]["length_m"])[:3]:  # the app's: the shortest
+        route = by_id[rec["route_id"]]
+        end = rec["sub_routes"][1][-1]
+        qual = {"route_id": route["route_id"] + ":qual", "nodes": route["nodes"][: end + 1],
+                "headings_deg": route["headings_deg"][: end + 1]}
+        for seed in range(3):
+            for i in range(1, 11):
+                answer = describe_route(qual, {"sub_routes": rec["sub_routes"][:2]}, g,
+                                        seed=worker_seed(seed, f"sim-{i:03d}"))
+                assert qualification_reasons(answer, patterns, min_words=3) == [], answer

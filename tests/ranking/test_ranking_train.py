@@ -2,14 +2,17 @@
 
 import json
 import shutil
+from collections import Counter
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from core.io import write_jsonl
 from pipeline.__main__ import main
 from ranking._errors import CheckpointError, NoJudgementsError, UnknownImagesError
 from ranking._synthetic import make_synthetic_panos
+from ranking.holdout import Holdout, held_out_views
 from ranking.model import RankerConfig, load_checkpoint
 from ranking.pairs import PairsConfig, sample_pairs
 from ranking.simulate import CrowdConfig, simulate_judgements
@@ -166,3 +169,60 @@ def test_cuda_without_a_gpu_is_a_clear_error(crowd, tmp_path, capsys):
     panos, path, _ = crowd
     assert _cli("--judgements", path, "--panos", panos, "--out", tmp_path / "r", "--device", "cuda") == 2
     assert "--device cuda was asked for but torch sees no CUDA GPU" in capsys.readouterr().err
+
+
+# -- held-out views and grouped pairs ------------------------------------------------------
+def test_view_split_keeps_held_out_views_out_of_training(crowd, tmp_path, tiny_config):
+    panos, path, judgements = crowd
+    index = pd.read_parquet(panos / "index.parquet")
+    view = TrainConfig(epochs=1, threads=1, split="view", val_fraction=0.3, split_block_m=50.0)
+    held = dict(zip(index["pano_id"], held_out_views(index["lat"], index["lon"], Holdout.of(view))))
+    side = Counter("val" if held[j["image_a"]] and held[j["image_b"]] else
+                   "cross" if held[j["image_a"]] != held[j["image_b"]] else "train" for j in judgements)
+    m = fit_from_files(path, [panos], tmp_path / "v", model_cfg=tiny_config, cfg=view, progress=False)
+    # The fixture's pairs were drawn without the split, so some straddle it: counted, never used.
+    assert (m["n_train_pairs"], m["n_val_pairs"], m["n_cross_pairs"]) == (side["train"], side["val"], side["cross"])
+    assert m["n_val_images"] == sum(held.values()) and m["n_val_images_in_training"] == 0
+    # Split by pair, nearly every held-out view was also judged in training.
+    p = fit_from_files(path, [panos], tmp_path / "p", model_cfg=tiny_config, cfg=TrainConfig(epochs=1, threads=1),
+                       progress=False)
+    assert p["n_cross_pairs"] == 0 and p["n_val_images_in_training"] > 0.9 * p["n_val_images"]
+
+
+def test_a_group_step_is_the_siamese_step_with_each_image_scored_once(tiny_config):
+    import torch
+
+    from ranking.model import pick_device
+    from ranking.train import TrainingPairs, _Trainer
+
+    g = torch.Generator().manual_seed(1)
+    images = torch.randint(0, 256, (6, 3, 32, 32), dtype=torch.uint8, generator=g)
+    pos = torch.tensor([0, 0, 1, 3, 4, 2, 5])
+    neg = torch.tensor([1, 2, 2, 4, 5, 5, 3])
+    data = TrainingPairs(images, pos, neg, pos[:0], neg[:0], groups=torch.tensor([0, 0, 0, 1, 1, 1, 1]))
+    cfg = TrainConfig(flip=False, threads=1, batch_size=7)
+    grouped = _Trainer(data, tiny_config, cfg, pick_device("cpu"), None)
+    paired = _Trainer(TrainingPairs(images, pos, neg, pos[:0], neg[:0]), tiny_config, cfg, pick_device("cpu"), None)
+    _, loss = paired.model(images[pos], images[neg])  # two forward passes per pair: 14 images
+    assert grouped._group_step(torch.arange(7)) == pytest.approx(loss.item() * 7, rel=1e-5)  # 6 images
+    loss.backward()  # the same gradient (the group step has stepped; its .grad is still there)
+    ga = torch.cat([p.grad.flatten() for p in grouped.model.parameters()])
+    gb = torch.cat([p.grad.flatten() for p in paired.model.parameters()])
+    # Equal up to float32 round-off: the sums run in another order.
+    assert (ga - gb).norm() <= 1e-4 * gb.norm()
+    total, seen = grouped.epoch()
+    assert seen == 7 and len(grouped.group_rows) == 2
+
+
+def test_grouped_judgements_train_by_group(crowd, tmp_path, tiny_config):
+    panos, _, _ = crowd
+    tasks, _ = sample_pairs([panos], cfg=PairsConfig(n=300, seed=0, group_size=6, gold_n=0))
+    path = tmp_path / "g.jsonl"
+    write_jsonl(path, simulate_judgements(tasks, {"epsilon": panos}, NOISY_CROWD))
+    cfg = TrainConfig(epochs=2, threads=1, batch_size=45, seed=2)
+    a = fit_from_files(path, [panos], tmp_path / "a", model_cfg=tiny_config, cfg=cfg, progress=False)
+    b = fit_from_files(path, [panos], tmp_path / "b", model_cfg=tiny_config, cfg=cfg, progress=False)
+    assert _drop_timing(a) == _drop_timing(b)
+    # Split by pair, a group's pairs fall on both sides; the training side keeps most groups.
+    assert 0.8 * len({t["group"] for t in tasks}) < a["n_groups"] <= len({t["group"] for t in tasks})
+    assert a["history"][0]["train_loss"] != a["history"][1]["train_loss"]
