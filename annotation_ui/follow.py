@@ -26,6 +26,7 @@ the assignment) and platforms. MTurk's preview shows the start view from
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import io
 import math
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ from sqlalchemy.exc import IntegrityError
 from . import allocation, db, importer, qualification, quality, security, tickets
 from .imagery import region_imagery
 from .inputs import clamp_int
-from .models import Assignment, FollowStep, Item, Submission, utcnow
+from .models import Assignment, FollowStep, Item, Submission, Worker, utcnow
 from .navigation import ACTION_NAMES, STOP, GraphMissingError, human_row, region_graph, sector_of
 
 bp = Blueprint("follow", __name__, url_prefix="/follow")
@@ -65,10 +66,12 @@ class Walk:
     max_steps: int
     gold: list[int]
     start_heading: float
+    # The number of moves when ``steps`` was not loaded (a step's running state, ``_step_walk``).
+    moves_n: int | None = None
 
     @property
     def n(self) -> int:
-        return len(self.steps)
+        return len(self.steps) if self.moves_n is None else self.moves_n
 
     def position(self, k: int) -> tuple[int, float]:
         """Node and heading after ``k`` steps (0 = the start)."""
@@ -83,15 +86,21 @@ def _payload(a: Assignment) -> dict:
 
 
 def _walk(a: Assignment, steps: list[FollowStep]) -> Walk:
-    p = _payload(a)
+    moves = [st for st in steps if st.action != STOP]
+    last = (moves[-1].to_node, moves[-1].heading_after) if moves else None
+    return _walk_of(_payload(a), moves, last, sum(st.length_m for st in moves))
+
+
+def _walk_of(p: dict, moves: list[FollowStep], last: tuple[int, float] | None, walked_m: float, *,
+             moves_n: int | None = None) -> Walk:
+    """The walk of item payload ``p`` after ``moves`` (or ``moves_n`` of them), ``last`` the last (node, heading)."""
     cfg = current_app.config
     gold = [int(x) for x in p["gold"]]
-    moves = [st for st in steps if st.action != STOP]
-    node, heading = (moves[-1].to_node, moves[-1].heading_after) if moves else (gold[0], float(p["start_heading"]))
-    return Walk(node=node, heading=heading, walked_m=sum(st.length_m for st in moves), steps=moves,
+    node, heading = last if last is not None else (gold[0], float(p["start_heading"]))
+    return Walk(node=node, heading=heading, walked_m=walked_m, steps=moves,
                 budget_m=round(float(cfg["FOLLOW_BUDGET"]) * float(p["gold_length_m"]), 1),
                 max_steps=int(math.ceil(float(cfg["FOLLOW_MAX_STEPS_FACTOR"]) * (len(gold) - 1))) + 20, gold=gold,
-                start_heading=float(p["start_heading"]))
+                start_heading=float(p["start_heading"]), moves_n=moves_n)
 
 
 def _steps(s, a: Assignment) -> list[FollowStep]:
@@ -106,10 +115,10 @@ def _graph(region: str):
         abort(503, description=f"This task cannot be shown right now: {e}")
 
 
-def _state(item: Item, walk: Walk, *, view_url: str | None) -> dict:
+def _state(region: str, walk: Walk, *, view_url: str | None) -> dict:
     """What the page needs after ``walk.n`` steps: the view, the roads, the budget. No node ids, no route."""
-    graph = _graph(item.region)
-    img = region_imagery(current_app.config["DATA_DIR"], item.region).image_for(walk.node, walk.heading)
+    graph = _graph(region)
+    img = region_imagery(current_app.config["DATA_DIR"], region).image_for(walk.node, walk.heading)
     roads = sorted(round((b - walk.heading) % 360.0, 1) for _, b in graph.roads(walk.node))
     return {
         "step_no": walk.n, "walked_m": round(walk.walked_m, 1), "budget_m": walk.budget_m,
@@ -181,7 +190,7 @@ def task(aid: str):
         return redirect(url_for("worker.follow.done", aid=a.id), 303)
     allocation.mark_served(s, a)  # time on task starts (each step reads it back from the row)
     walk = _walk(a, _steps(s, a))
-    state = _state(a.item, walk, view_url=url_for("worker.follow.view", aid=a.id, n=walk.n))
+    state = _state(a.item.region, walk, view_url=url_for("worker.follow.view", aid=a.id, n=walk.n))
     s.rollback()
     return _render(a.item, walk, state, mode="task", assignment=a,
                    csrf=security.csrf_token("task", a.id, g.worker.id))
@@ -210,7 +219,7 @@ def preview_page():
     walk = Walk(node=int(p["gold"][0]), heading=float(p["start_heading"]), walked_m=0.0, steps=[],
                 budget_m=round(float(current_app.config["FOLLOW_BUDGET"]) * float(p["gold_length_m"]), 1),
                 max_steps=0, gold=[int(x) for x in p["gold"]], start_heading=float(p["start_heading"]))
-    state = _state(item, walk, view_url=url_for("follow_preview.start_view", item_id=item.id))
+    state = _state(item.region, walk, view_url=url_for("follow_preview.start_view", item_id=item.id))
     return _render(item, walk, state, mode="preview")
 
 
@@ -291,71 +300,206 @@ def _step_error(message: str, status: int):
 
 @bp.post("/<aid>/step")
 def step(aid: str):
-    """Apply one action (0..7 move, 8 stop) for the walker; answer with the new state (JSON) or a redirect."""
+    """Apply one action (0..7 move, 8 stop) for the walker; answer with the new state (JSON) or a redirect.
+
+    A move costs two round trips: the read (``_load_for_step``: the worker, the
+    lease, its item and the walk so far as a running state) and the write
+    (``_store_step``); the lease's every step is read only when the walk ends.
+    """
     tickets.not_blocked()
-    s = db.session()
-    a = s.get(Assignment, aid) if isinstance(aid, str) and len(aid) <= 32 else None
-    if a is None or a.kind != "follow":
+    t = _step_task(aid)
+    if t is None or t.kind != "follow":
         return _step_error("There is no such task for you.", 404)
     try:
-        security.check_csrf(request.form.get("csrf_token"), "task", a.id, g.worker.id)
+        security.check_csrf(request.form.get("csrf_token"), "task", t.id, g.worker.id)
     except security.CSRFError:
-        if a.worker_id != g.worker.id:
+        if t.worker_id != g.worker.id:
             return _step_error("There is no such task for you.", 404)
         return _step_error("This page has expired or belongs to another task. Please reload it.", 400)
-    if a.worker_id != g.worker.id:
+    if t.worker_id != g.worker.id:
         return _step_error(_LOST, 409)  # a valid token: this was theirs, and the lease went to someone else
-    if a.status == "submitted":
-        return _done_response(a)
+    if t.status == "submitted":
+        return _done_response(t)
     action = clamp_int(request.form.get("action"), None, lo=-1, hi=99)
     if action is None or not 0 <= action <= STOP:
         return _step_error("Please choose a direction to walk in, or stop.", 422)
     step_no = clamp_int(request.form.get("step_no"), -1, lo=-1, hi=10**6)
     client_ts = clamp_int(request.form.get("client_ts_ms"), None, hi=10**14)
-    steps = _steps(s, a)
-    walk = _walk(a, steps)
+    walk = t.walk
     if step_no != walk.n:
         # A replay, a double click or a second tab: apply nothing, show where the walker really is.
-        return _state_response(a, walk, stale=True)
+        return _state_response(t, walk, stale=True)
     if action == STOP:
-        return _finish(a, walk, "worker", client_ts=client_ts)
-    graph = _graph(a.item.region)
-    move = graph.step(walk.node, walk.heading, action)
+        return _finish_walk(t, "worker", client_ts=client_ts)
+    move = _graph(t.region).step(walk.node, walk.heading, action)
     if walk.walked_m + move.length_m > walk.budget_m + 1e-6:
         # As in navigation.env: a move past the budget is not made; the walk ends where it is.
-        return _finish(a, walk, "budget", client_ts=client_ts, refused=action)
+        return _finish_walk(t, "budget", client_ts=client_ts, refused=action)
     now = utcnow()
-    start = a.served_at or a.leased_at or now
-    row = FollowStep(assignment_id=a.id, lease_no=a.lease_count, worker_id=g.worker.id, n=walk.n, action=action,
-                     from_node=walk.node, to_node=move.node, heading_before=walk.heading,
-                     heading_after=move.heading_deg, length_m=move.length_m, server_at=now,
-                     t_s=round(max(0.0, (now - start).total_seconds()), 3), client_ts_ms=client_ts)
+    start = t.served_at or t.leased_at or now
+    row = {"assignment_id": t.id, "lease_no": t.lease_count, "worker_id": g.worker.id, "n": walk.n, "action": action,
+           "from_node": walk.node, "to_node": move.node, "heading_before": walk.heading,
+           "heading_after": move.heading_deg, "length_m": move.length_m, "server_at": now,
+           "t_s": round(max(0.0, (now - start).total_seconds()), 3), "client_ts_ms": client_ts}
+    try:
+        held = _store_step(row, expires=now + _lease())
+    except IntegrityError:
+        db.session().rollback()  # the same step number arrived twice at once: the other one counts
+        _, again = _read_step(g.worker.id, t.id)
+        return _state_response(t, (again or t).walk, stale=True)
+    if not held:
+        return _after_lost(t, walk)
+    walk = _walk_of(t.payload, [], (move.node, move.heading_deg), walk.walked_m + move.length_m, moves_n=walk.n + 1)
+    if walk.n >= walk.max_steps:
+        return _finish_walk(t, "step_limit", client_ts=client_ts)
+    return _state_response(t, walk)
+
+
+# -- a step's read and write, one round trip each ----------------------------------------
+_A, _I, _FS, _W = Assignment.__table__, Item.__table__, FollowStep.__table__, Worker.__table__
+_STEP_COLUMNS = ("assignment_id", "lease_no", "worker_id", "n", "action", "from_node", "to_node", "heading_before",
+                 "heading_after", "length_m", "server_at", "t_s", "client_ts_ms")
+
+
+@dataclass(frozen=True)
+class StepTask:
+    """A follow assignment as a step reads it: the lease, its item, and its walk so far (``walk``, no steps loaded)."""
+
+    id: str
+    item_id: int
+    kind: str
+    status: str
+    worker_id: str | None
+    lease_count: int
+    served_at: dt.datetime | None
+    leased_at: dt.datetime | None
+    region: str
+    payload: dict
+    walk: Walk
+
+
+@functools.lru_cache(maxsize=None)
+def _step_read() -> db.Direct:
+    """The worker and (by id) an assignment, its item and its lease's walk so far, in one statement.
+
+    The walk comes as a running state: how many moves, their metres, and the last
+    one's node and heading (through the UNIQUE (assignment, lease, n) index), not
+    every step again. A worker row with NULL task columns: no such assignment.
+    """
+    moves = sa.and_(_FS.c.assignment_id == _A.c.id, _FS.c.lease_no == _A.c.lease_count, _FS.c.action != STOP)
+    last = sa.select(_FS.c.to_node).where(moves).order_by(_FS.c.n.desc()).limit(1)
+    task = [c.label(f"t_{c.name}") for c in (_A.c.id, _A.c.item_id, _A.c.kind, _A.c.status, _A.c.worker_id,
+                                             _A.c.lease_count, _A.c.served_at, _A.c.leased_at)]
+    task += [_I.c.region.label("t_region"), _I.c.payload.label("t_payload"),
+             sa.select(sa.func.count()).select_from(_FS).where(moves).scalar_subquery().label("t_moves"),
+             # Floats as the driver reads them (float() below): a Float's result processor needs the column's type.
+             sa.type_coerce(sa.select(sa.func.sum(_FS.c.length_m)).where(moves).scalar_subquery(),
+                            sa.types.NullType()).label("t_walked_m"),
+             last.scalar_subquery().label("t_node"),
+             sa.type_coerce(last.with_only_columns(_FS.c.heading_after).scalar_subquery(),
+                            sa.types.NullType()).label("t_heading")]
+    return db.Direct(sa.select(_W, *task)
+                     .select_from(_W.outerjoin(_A.join(_I, _I.c.id == _A.c.item_id), _A.c.id == sa.bindparam("aid")))
+                     .where(_W.c.id == sa.bindparam("wid")))
+
+
+def _read_step(worker_id: str, aid: str) -> tuple[allocation.WorkerRecord | None, StepTask | None]:
+    """Read the worker and the step's task in one round trip (autocommit); (None, None) when there is no worker."""
+    with db.autocommit(db.engine()) as conn:
+        r = _step_read().first(conn, {"wid": worker_id, "aid": aid})
+    if r is None:
+        return None, None
+    worker = allocation.WorkerRecord(**{c.name: r[c.name] for c in _W.c})
+    if r["t_id"] is None:
+        return worker, None
+    p = r["t_payload"]
+    last = (int(r["t_node"]), float(r["t_heading"])) if r["t_moves"] else None
+    walk = _walk_of(p, [], last, float(r["t_walked_m"] or 0.0), moves_n=int(r["t_moves"]))
+    return worker, StepTask(id=r["t_id"], item_id=r["t_item_id"], kind=r["t_kind"], status=r["t_status"],
+                            worker_id=r["t_worker_id"], lease_count=r["t_lease_count"], served_at=r["t_served_at"],
+                            leased_at=r["t_leased_at"], region=r["t_region"], payload=p, walk=walk)
+
+
+@tickets.load_worker_with("worker.follow.step")
+def _load_for_step(ticket: dict):
+    """A step: the worker and its task in one round trip; the task is kept for the view (``g.t2n_step``)."""
+    aid = (request.view_args or {}).get("aid")
+    if not (isinstance(aid, str) and len(aid) <= 32):
+        return None
+    worker, t = _read_step(ticket["w"], aid)
+    if worker is not None:
+        g.t2n_step = (aid, t)
+    return worker
+
+
+def _step_task(aid: str) -> StepTask | None:
+    """The step's task (read with the worker when the ticket was checked, else now); None when there is none."""
+    if not isinstance(aid, str) or len(aid) > 32:
+        return None
+    pre = g.pop("t2n_step", None)
+    if pre is not None and pre[0] == aid:
+        return pre[1]
+    return _read_step(g.worker.id, aid)[1]
+
+
+@functools.lru_cache(maxsize=None)
+def _step_write_pg() -> db.Direct:
+    """PostgreSQL: extend the lease and insert the step in one statement (data-modifying CTEs).
+
+    ``held`` extends the lease only while it is this worker's; the step is inserted
+    only if it did. Run in autocommit it is its own transaction: no BEGIN and COMMIT
+    round trips. A step number stored already fails it whole (``IntegrityError``).
+    """
+    held = (sa.update(_A).where(_A.c.id == sa.bindparam("p_assignment_id"),
+                                _A.c.worker_id == sa.bindparam("p_worker_id"), _A.c.status == "leased")
+            .values(lease_expires_at=sa.bindparam("p_expires", type_=_A.c.lease_expires_at.type))
+            .returning(_A.c.id).cte("held"))
+    row = sa.select(*[sa.bindparam(f"p_{c}", type_=_FS.c[c].type) for c in _STEP_COLUMNS]).select_from(held)
+    ins = sa.insert(_FS).from_select(list(_STEP_COLUMNS), row).returning(_FS.c.id).cte("ins")
+    return db.Direct(sa.select(sa.select(held.c.id).scalar_subquery().label("held"),
+                               sa.select(ins.c.id).scalar_subquery().label("step_id")))
+
+
+def _store_step(row: dict, *, expires: dt.datetime) -> bool:
+    """Store a step with its lease's extension, only while the lease is the worker's; False when it is not.
+
+    The two land together. PostgreSQL: one statement (``_step_write_pg``); SQLite: a
+    write transaction (``db.begin_write``) with the UPDATE and the INSERT.
+    """
+    s = db.session()
+    bind = s.get_bind()
+    if bind.dialect.name == "postgresql" and not s.in_transaction():
+        with db.autocommit(bind) as conn:
+            got = _step_write_pg().first(conn, {**{f"p_{k}": v for k, v in row.items()}, "p_expires": expires})
+        return got is not None and got["held"] is not None
     db.begin_write(s)
-    # The step and the lease's extension land together, and only while the lease is this worker's.
-    held = s.execute(sa.update(Assignment).where(Assignment.id == a.id, Assignment.worker_id == g.worker.id,
+    held = s.execute(sa.update(Assignment).where(Assignment.id == row["assignment_id"],
+                                                 Assignment.worker_id == row["worker_id"],
                                                  Assignment.status == "leased")
-                     .values(lease_expires_at=now + _lease())
+                     .values(lease_expires_at=expires)
                      .execution_options(synchronize_session=False))
     if held.rowcount != 1:
         s.rollback()
-        return _after_lost(a, walk)
-    s.add(row)
-    try:
-        s.commit()
-    except IntegrityError:
-        s.rollback()  # the same step number arrived twice at once: the other one counts
-        return _state_response(a, _walk(a, _steps(s, a)), stale=True)
-    walk = _walk(a, steps + [row])
-    if walk.n >= walk.max_steps:
-        return _finish(a, walk, "step_limit", client_ts=client_ts)
-    return _state_response(a, walk)
+        return False
+    s.add(FollowStep(**row))
+    s.commit()
+    return True
+
+
+def _finish_walk(t: StepTask, stopped_by: str, **kw):
+    """End the walk: the assignment and every step of its lease read as ``_finish`` needs them (once a walk)."""
+    s = db.session()
+    a = s.get(Assignment, t.id)
+    if a is None:
+        return _step_error("There is no such task for you.", 404)
+    return _finish(a, _walk(a, _steps(s, a)), stopped_by, **kw)
 
 
 def _lease() -> dt.timedelta:
     return dt.timedelta(seconds=int(current_app.config["LEASE_DESCRIBE_S"]))
 
 
-def _after_lost(a: Assignment, walk: Walk):
+def _after_lost(a: StepTask, walk: Walk):
     s = db.session()
     cur = s.get(Assignment, a.id, populate_existing=True)
     if cur is not None and cur.status == "submitted" and cur.worker_id == g.worker.id:
@@ -363,10 +507,10 @@ def _after_lost(a: Assignment, walk: Walk):
     return _step_error(_LOST, 409)
 
 
-def _state_response(a: Assignment, walk: Walk, *, stale: bool = False):
+def _state_response(a: StepTask, walk: Walk, *, stale: bool = False):
     if not _wants_json():
         return redirect(url_for("worker.follow.task", aid=a.id), 303)
-    state = _state(a.item, walk, view_url=url_for("worker.follow.view", aid=a.id, n=walk.n))
+    state = _state(a.region, walk, view_url=url_for("worker.follow.view", aid=a.id, n=walk.n))
     state["stale"] = stale
     db.session().rollback()
     return _json(state)

@@ -23,6 +23,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import sqlalchemy as sa
@@ -85,39 +86,43 @@ def street_names_from_edges(edges) -> list[str]:
     return sorted(names)
 
 
-def _basemap_segments(nodes, edges, bbox: tuple[float, float, float, float]) -> list[list[float]]:
+def _basemap_segments(nodes, edges, bbox: tuple[float, float, float, float], *,
+                      arrays: tuple | None = None) -> list[list[float]]:
     """Return road segments ``[lat1, lon1, lat2, lon2]`` inside ``bbox`` (south, west, north, east).
 
     Densification nodes (``osm_id == -1``, degree 2) lie on straight lines between
-    OSM nodes, so chains through them are merged into one segment.
+    OSM nodes, so chains through them are merged into one segment. ``arrays`` is
+    ``_graph_arrays(nodes, edges)``, computed once per import rather than per route.
     """
     s, w, n, e = bbox
-    lat = nodes["lat"].to_numpy()
-    lon = nodes["lon"].to_numpy()
+    lat, lon, osm, eu, ev = arrays or _graph_arrays(nodes, edges)
     inside = (lat >= s) & (lat <= n) & (lon >= w) & (lon <= e)
-    osm = nodes["osm_id"].to_numpy() if "osm_id" in nodes.columns else None
     adj: dict[int, set[int]] = defaultdict(set)
-    for u, v in zip(edges["u"].to_numpy(), edges["v"].to_numpy()):
-        u, v = int(u), int(v)
-        if u != v and (inside[u] or inside[v]):
-            adj[u].add(v)
-            adj[v].add(u)
-
-    def removable(x: int) -> bool:
-        return osm is not None and int(osm[x]) == -1 and len(adj[x]) == 2
+    # The edges touching the box, picked in one vectorised pass (a Python loop over every edge of the
+    # region per route made an import of 10,000 routes take half an hour), in the file's order.
+    sel = np.flatnonzero((eu != ev) & (inside[eu] | inside[ev])) if len(eu) else np.zeros(0, np.int64)
+    for u, v in zip(eu[sel].tolist(), ev[sel].tolist()):
+        adj[u].add(v)
+        adj[v].add(u)
+    dense = set() if osm is None else {x for x, near in adj.items() if len(near) == 2 and osm[x] == -1}
 
     seen: set[tuple[int, int]] = set()
+    walked: set[tuple[int, int]] = set()  # (end, last hop) of every chain walked: the same chain backwards
     out = []
     for a in list(adj):
-        if removable(a):
+        if a in dense:
             continue
         for b0 in adj[a]:
+            if (a, b0) in walked:
+                continue  # walking it back would reach a segment already kept (or a loop)
             prev, cur = a, b0
             guard = 0
-            while removable(cur) and guard < 100_000:
-                nxt = next(x for x in adj[cur] if x != prev)
-                prev, cur = cur, nxt
+            while cur in dense and guard < 100_000:
+                x, y = adj[cur]
+                prev, cur = cur, (y if x == prev else x)
                 guard += 1
+            if cur not in dense:
+                walked.add((cur, prev))
             key = (min(a, cur), max(a, cur), )
             if key in seen or a == cur:
                 continue
@@ -128,7 +133,17 @@ def _basemap_segments(nodes, edges, bbox: tuple[float, float, float, float]) -> 
     return out
 
 
-def _route_payload(rec: dict, route: dict | None, nodes, edges, pano_rows: dict, region: str) -> dict:
+def _graph_arrays(nodes, edges) -> tuple:
+    """``(lat, lon, osm_id or None, u, v)`` as NumPy arrays: what ``_basemap_segments`` reads for every route."""
+    osm = nodes["osm_id"].to_numpy(np.int64) if "osm_id" in nodes.columns else None
+    return (nodes["lat"].to_numpy(np.float64), nodes["lon"].to_numpy(np.float64), osm,
+            edges["u"].to_numpy(np.int64), edges["v"].to_numpy(np.int64))
+
+
+def _route_payload(rec: dict, route: dict | None, nodes, edges, pano_rows: dict, region: str, *,
+                   arrays: tuple | None = None) -> dict:
+    arrays = arrays or _graph_arrays(nodes, edges)
+    node_lat, node_lon = arrays[0], arrays[1]
     node_ids = [int(x) for x in rec["nodes"]]
     pano_ids = rec.get("pano_ids") or [None] * len(node_ids)
     headings = (route or {}).get("headings_deg") or [0.0] * len(node_ids)
@@ -137,8 +152,8 @@ def _route_payload(rec: dict, route: dict | None, nodes, edges, pano_rows: dict,
         row = pano_rows.get(pano_ids[pos]) if pano_ids[pos] else None
         steps.append({
             "node": nid,
-            "lat": round(float(nodes["lat"].iat[nid]), 7),
-            "lon": round(float(nodes["lon"].iat[nid]), 7),
+            "lat": round(float(node_lat[nid]), 7),
+            "lon": round(float(node_lon[nid]), 7),
             "heading": round(float(headings[pos]) if pos < len(headings) else 0.0, 2),
             "pano": row["path"] if row else None,
             "views": {v: row.get(f"view_{v}") for v in VIEWS} if row else None,
@@ -160,7 +175,7 @@ def _route_payload(rec: dict, route: dict | None, nodes, edges, pano_rows: dict,
         "sub_routes": sub_routes,
         "landmarks": landmarks,
         "bbox": list(bbox),
-        "basemap": _basemap_segments(nodes, edges, bbox),
+        "basemap": _basemap_segments(nodes, edges, bbox, arrays=arrays),
     }
 
 
@@ -342,6 +357,7 @@ def read_region(data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -
             edges = pd.DataFrame({"u": [], "v": []})
         index = _read_parquet(index_path, ("pano_id", "path"), "rerun the panos stage")
         pano_rows = {r["pano_id"]: r for r in index.to_dict("records")}
+        arrays = _graph_arrays(nodes, edges)
         routes = {}
         routes_path = paths.routes
         if routes_path.exists():
@@ -357,7 +373,8 @@ def read_region(data_dir: str | Path, region: str, *, qual_subroutes: int = 2) -
                 continue
             _check_route(rec, where, len(nodes))
             try:
-                payload = _route_payload(rec, routes.get(rec["route_id"]), nodes, edges, pano_rows, region)
+                payload = _route_payload(rec, routes.get(rec["route_id"]), nodes, edges, pano_rows, region,
+                                         arrays=arrays)
             except (KeyError, TypeError, ValueError, IndexError) as e:
                 msg = (f"{where} (route {rec['route_id']!r}) does not fit routes.jsonl, the graph or the panoramas "
                        f"({type(e).__name__}: {e}); regenerate the route and landmark files (make routes landmarks).")

@@ -219,6 +219,7 @@ def _load(nodes_path: Path, edges_path: Path, env_dir: Path) -> RegionGraph:
 
 
 _CACHE: dict[tuple, RegionGraph] = {}
+_PATHS: dict[tuple[str, str], tuple] = {}
 _LOCK = threading.Lock()
 
 
@@ -228,14 +229,17 @@ def region_graph(data_dir: str | Path, region: str) -> RegionGraph:
     That is ``data/<region>/panos/env/`` (the environment graph) with the city
     graph's coordinates when the panos stage wrote it, else ``data/<region>/graph``.
     """
-    paths = RegionPaths.of(region, data_dir)
-    g, nodes_path, edges_path = paths.graph_dir, paths.nodes, paths.edges
-    if not nodes_path.exists() or not edges_path.exists():
+    where = _PATHS.get((str(data_dir), region))
+    if where is None:  # every follow step asks: the paths are worked out once, the files' times checked each time
+        paths = RegionPaths.of(region, data_dir)
+        where = _PATHS[(str(data_dir), region)] = (paths.graph_dir, paths.nodes, paths.edges, paths.env_dir,
+                                                   str(paths.graph_dir.resolve()))
+    g, nodes_path, edges_path, env, resolved = where
+    key = (resolved, _mtime(nodes_path), _mtime(edges_path), _mtime(env / "nodes.parquet"),
+           _mtime(env / "edges.parquet"))
+    if not key[1] or not key[2]:
         msg = f"Region {region!r} has no graph ({str(g)!r}); run the graph stage before publishing follow tasks."
         raise GraphMissingError(msg)
-    env = paths.env_dir
-    key = (str(g.resolve()), _mtime(nodes_path), _mtime(edges_path), _mtime(env / "nodes.parquet"),
-           _mtime(env / "edges.parquet"))
     with _LOCK:
         hit = _CACHE.get(key)
         if hit is None:

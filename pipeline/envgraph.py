@@ -6,7 +6,9 @@ joined by the roads between them. The graph stage samples a location every
 ``[network] spacing_m`` metres; the panos stage decides which of them get a
 panorama (:func:`select_locations`: every node, or one every ``[panos]
 spacing_m`` metres with every intersection, dead end and route end kept, over
-the whole graph or a corridor around the routes), fetches or renders them, and
+the whole graph or a corridor around the routes; the routes stage draws the
+route ends among those locations, so 10,714 routes do not densify the
+environment), fetches or renders them, and
 then :func:`contract` builds the graph of the nodes that have one:
 
 * a node without imagery is removed and the roads through it are joined: an
@@ -152,9 +154,12 @@ def select_locations(nodes: pd.DataFrame, edges: pd.DataFrame, routes: list[dict
         msg = "graph/nodes.parquet node ids must be 0..N-1; build the graph again (`python -m pipeline graph`)."
         raise InputFileError(msg)
     on_route = np.asarray(sorted({int(x) for r in routes for x in r["nodes"]}), dtype=np.int64)
-    ends = [int(x) for r in routes for x in (r["nodes"][0], r["nodes"][-1])]
+    ends = np.asarray([int(x) for r in routes for x in (r["nodes"][0], r["nodes"][-1])], dtype=np.int64)
     keep = np.ones(n, dtype=bool) if cov.spacing_m <= 0 else thin_chains(nodes.sort_values("node_id"), edges,
-                                                                          cov.spacing_m, anchors=ends)
+                                                                          cov.spacing_m)
+    # The routes stage draws the ends among these locations (pipeline/cli/routes.py), so this adds
+    # nothing; routes sampled otherwise get their ends added, one node each, the marks unmoved.
+    keep[ends] = True
     if cov.coverage == "corridor":
         keep &= corridor_mask(n, edges, on_route, cov.corridor_m)
     return np.flatnonzero(keep)

@@ -315,10 +315,14 @@ class LandmarkBound:
         return np.isfinite(lb) & (lb > max_length_m * (1.0 + SLACK))
 
 
-def _candidates(sampler: PairSampler, bound: LandmarkBound | None, rng: np.random.Generator,
+def _candidates(sampler: PairSampler, ends: np.ndarray, bound: LandmarkBound | None, rng: np.random.Generator,
                 reasons: Counter) -> Iterator[tuple[int, int, bool]]:
-    """Yield ``(src, dst, too long by the landmarks)`` for every candidate pair, in draw order."""
-    for src, dst in sampler.batches(rng, reasons):
+    """Yield ``(src, dst, too long by the landmarks)`` for every candidate pair, in draw order.
+
+    The sampler draws among ``ends`` (its rows are positions in ``ends``); the pairs are graph node ids.
+    """
+    for i, j in sampler.batches(rng, reasons):
+        src, dst = ends[i], ends[j]
         far = bound.too_long(src, dst, sampler.max_length_m) if bound else np.zeros(len(src), dtype=bool)
         yield from zip(src.tolist(), dst.tolist(), far.tolist())
 
@@ -355,7 +359,7 @@ def _record(csr: Graph, path: list[int], length: float, n_inter: int, clusters: 
 
 def sample_routes(
     graph: CityGraph, n: int, *, settings: RoutesConfig = RoutesConfig(), region: str = "region", progress: bool = True,
-    router: RouteFn | None = None, landmarks: int = LANDMARKS,
+    router: RouteFn | None = None, landmarks: int = LANDMARKS, endpoints: np.ndarray | None = None,
 ) -> tuple[list[dict], np.ndarray, dict]:
     """Sample ``n`` distinct routes; return (routes, cluster labels, rejection counts).
 
@@ -363,6 +367,11 @@ def sample_routes(
     for instance by networkx in ``bench/route_sampler.py``, and ``landmarks``
     sets the landmarks of the :class:`LandmarkBound` (0: none). The routes
     depend on neither, only on the graph, ``settings`` and its seed.
+    ``endpoints`` (node ids) are the nodes a route may start and end at, by
+    default all: the K-means still clusters every node, and the source and
+    destination are drawn uniformly among the endpoints of their clusters (the
+    routes stage passes the nodes that will have a panorama, so a route starts
+    and ends at a location of the environment).
     """
     s = settings
     labels = cluster_nodes(graph, s.k_clusters, s.seed)
@@ -371,7 +380,9 @@ def sample_routes(
     is_inter = graph.nodes["is_intersection"].to_numpy()
     rng = np.random.default_rng(s.seed)
     reasons: Counter = Counter()
-    sampler = PairSampler(csr.lat, csr.lon, labels, s.k_clusters, s.max_length_m)
+    ends = (np.arange(len(csr.lat), dtype=np.int64) if endpoints is None
+            else np.unique(np.asarray(endpoints, dtype=np.int64)))
+    sampler = PairSampler(csr.lat[ends], csr.lon[ends], labels[ends], s.k_clusters, s.max_length_m)
     bound = LandmarkBound(csr, landmarks) if landmarks > 0 else None
     routes: list[dict] = []
     seen_seq: set[tuple[int, ...]] = set()
@@ -383,7 +394,7 @@ def sample_routes(
     # Stop early when new routes have stopped turning up: the graph has no more to give.
     stall_limit = max(10 * s.max_attempts_per_route, 2_000)
     bar = tqdm(total=n, desc="routes", unit="route", disable=not progress, leave=False)
-    for src, dst, far in _candidates(sampler, bound, rng, reasons):
+    for src, dst, far in _candidates(sampler, ends, bound, rng, reasons):
         if len(routes) >= n or attempts >= max_attempts or attempts - last_found >= stall_limit:
             break
         attempts += 1

@@ -12,6 +12,7 @@ arrives on the ``simulated`` platform, so the app stores ``source = simulated``.
 
 from __future__ import annotations
 
+import contextlib
 import html
 import http.client
 import io
@@ -147,6 +148,12 @@ class SimWorker:
         self.record = record or (lambda label, seconds, status: None)
         self.think = think or (lambda what: None)
         self.fetch_media = fetch_media
+        # Whether a describer fetches every step's panorama and views (a browser does; the texts never use
+        # them): the crowd pass turns it off, keeping the images of the ranking pairs it judges.
+        self.route_media = True
+        # ``turn()`` is held around every request that may lease a task (asking for one, an answer the app
+        # answers with the next): a crowd pass runs its workers at once but lets them lease in a fixed order.
+        self.turn = contextlib.nullcontext
         # Like a browser cache: each image URL is fetched once (the app sends max-age for images).
         self.cache_media = cache_media
         self._media_cache: dict[str, bytes | None] = {}
@@ -285,7 +292,8 @@ class SimWorker:
         task_path = self._next_task.pop(kind, None)
         page_r = self.request("GET", task_path, label=f"{kind}_page") if task_path else None
         if page_r is None or page_r.status == 404:  # no next task yet, or it went to someone else meanwhile
-            r = self.request("GET", self._w(f"next/{kind}"), label="next")
+            with self.turn():
+                r = self.request("GET", self._w(f"next/{kind}"), label="next")
             if r.status == 200:
                 return "none"
             self._expect(r, 302, 303, what=f"asking for a {kind} task")
@@ -308,7 +316,8 @@ class SimWorker:
         else:
             fields.update(self._describe_fields(page_r.text, fields))
             self.think("write")
-        r = self.request("POST", task_path, form=fields, label=f"{kind}_submit")
+        with self.turn():
+            r = self.request("POST", task_path, form=fields, label=f"{kind}_submit")
         if r.status == 409:
             return "lost"
         self._expect(r, 302, 303, what=f"submitting the {kind} task")
@@ -379,7 +388,7 @@ class SimWorker:
         media_base = html.unescape(mb.group(1)) if mb else ""
         for st in steps[1:]:
             self.think("step")
-            if self.fetch_media and media_base:
+            if self.fetch_media and self.route_media and media_base:
                 for rel in [st.get("pano")] + list((st.get("views") or {}).values()):
                     if rel:
                         self._media(media_base + quote(rel))

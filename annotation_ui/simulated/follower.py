@@ -104,7 +104,8 @@ class SimFollower(SimWorker):
 
     def _open_task(self) -> tuple[str, dict, dict] | None:
         """Take the next follow task: its path, the page's walk state and its form fields; None when none is left."""
-        r = self.request("GET", self._w("follow/next"), label="next")
+        with self.turn():
+            r = self.request("GET", self._w("follow/next"), label="next")
         if r.status == 200:
             return None
         self._expect(r, 302, 303, what="asking for directions to follow")

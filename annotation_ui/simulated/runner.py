@@ -20,6 +20,7 @@ arrive on the simulated platform, whatever their ids (``sim-001``, ...) say.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import logging
@@ -93,46 +94,125 @@ class Crowd:
     think: Callable[[str], None] | None = None
     parallel: int = 1
     finish: bool = True
+    route_media: bool = True
+    in_turns: bool = False
 
     def worker_id(self, i: int) -> str:
         return f"{self.prefix}{i + 1:03d}"
 
     def run(self, one: Callable[[SimWorker], None], make: Callable[[int], SimWorker], summary: dict) -> dict:
-        """Arrive and qualify each worker ``make(i)`` makes, then ``one(worker)``; collect errors into ``summary``."""
+        """Arrive and qualify each worker ``make(i)`` makes, then ``one(worker)``; collect errors into ``summary``.
+
+        ``in_turns``: the workers arrive and qualify one by one, then every qualified
+        one works at once, but they lease tasks in turn (:class:`Turns`), so which
+        worker gets which task, and so every text and walk, is the same run after run.
+        """
         secret = self.secret or read_app_secret()
         lock = threading.Lock()
 
         summary.setdefault("not_qualified", {})
 
-        def each(i: int) -> None:
+        def failed(w: SimWorker, e: Exception) -> None:
+            with lock:
+                if isinstance(e, CrowdHTTPError):
+                    summary["errors"].append(str(e))
+                else:  # the worker's own answer failed: say so, go on
+                    summary["errors"].append(f"Simulated worker {w.worker_id}: {type(e).__name__}: {e}")
+
+        def start(i: int) -> SimWorker | None:
             w = make(i)
+            w.route_media = self.route_media
             try:
                 w.arrive(make_simulated_token(w.worker_id, secret), platform=SIMULATED_PLATFORM)
                 if not w.qualify():
                     with lock:
                         summary["not_qualified"][w.worker_id] = list(w.qual_reasons)
-                    return
-                with lock:
-                    summary["qualified"] += 1
+                    w.close()
+                    return None
+            except (CrowdHTTPError, ValueError, KeyError, TypeError, OSError) as e:
+                failed(w, e)
+                w.close()
+                return None
+            with lock:
+                summary["qualified"] += 1
+            return w
+
+        def work(w: SimWorker) -> None:
+            try:
                 one(w)
                 if self.finish:
                     w.finish()
-            except CrowdHTTPError as e:
-                with lock:
-                    summary["errors"].append(str(e))
-            except (ValueError, KeyError, TypeError, OSError) as e:  # the worker's own answer failed: say so, go on
-                with lock:
-                    summary["errors"].append(f"Simulated worker {w.worker_id}: {type(e).__name__}: {e}")
+            except (CrowdHTTPError, ValueError, KeyError, TypeError, OSError) as e:
+                failed(w, e)
             finally:
                 w.close()
 
-        if self.parallel <= 1:
+        def each(i: int) -> None:
+            w = start(i)
+            if w is not None:
+                work(w)
+
+        if self.in_turns:
+            self._run_in_turns([w for w in map(start, range(self.n_workers)) if w is not None], work)
+        elif self.parallel <= 1:
             for i in range(self.n_workers):
                 each(i)
         else:
             with ThreadPoolExecutor(max_workers=self.parallel) as ex:
                 list(ex.map(each, range(self.n_workers)))
         return summary
+
+    @staticmethod
+    def _run_in_turns(ready: list[SimWorker], work: Callable[[SimWorker], None]) -> None:
+        """Run ``work`` on every worker of ``ready`` at once, leasing in turn (in the order of ``ready``)."""
+        turns = Turns([w.worker_id for w in ready])
+
+        def in_turn(w: SimWorker) -> None:
+            w.turn = lambda: turns.turn(w.worker_id)
+            try:
+                work(w)
+            finally:
+                turns.leave(w.worker_id)
+
+        if ready:
+            with ThreadPoolExecutor(max_workers=len(ready)) as ex:
+                list(ex.map(in_turn, ready))
+
+
+class Turns:
+    """Workers that run at once but take turns, round and round in a fixed order, at the requests that lease tasks.
+
+    ``with turns.turn(worker_id):`` waits for that worker's turn, and passes it on
+    after; ``leave(worker_id)`` takes a worker out of the round (it has no more work).
+    A worker whose turn comes while it is busy keeps the others waiting, so every
+    lease is taken in the same order whatever the threads' timing.
+    """
+
+    def __init__(self, order: Sequence[str]):
+        self._order = list(order)
+        self._pos = 0
+        self._cv = threading.Condition()
+
+    @contextlib.contextmanager
+    def turn(self, worker_id: str):
+        with self._cv:
+            self._cv.wait_for(lambda: self._order[self._pos] == worker_id)
+        try:
+            yield
+        finally:
+            with self._cv:
+                self._pos = (self._pos + 1) % len(self._order)
+                self._cv.notify_all()
+
+    def leave(self, worker_id: str) -> None:
+        with self._cv:
+            k = self._order.index(worker_id)
+            del self._order[k]
+            if k < self._pos:
+                self._pos -= 1
+            if self._pos >= len(self._order):
+                self._pos = 0
+            self._cv.notify_all()
 
 
 def run_simulated_crowd(base_url: str, *, n_workers: int, seed: int, kinds: Sequence[str] = ("rank", "describe"),
@@ -337,6 +417,7 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
     logging.getLogger("alembic").setLevel(logging.WARNING)  # its plugin and context lines too
     app = create_app({"SIMULATED_CROWD": True})
     _import_once(app, region)
+    _lazy_commits(app)
     server = make_server("127.0.0.1", 0, app, threaded=True)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
@@ -346,7 +427,8 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
         paths = RegionPaths.of(region, app.config["DATA_DIR"])
         graph, has_graph = paths.graph_dir, paths.nodes.exists()
         crowd = {"n_workers": n_workers, "seed": seed, "secret": app.config["SECRET_KEY"],
-                 "graph_dir": graph if has_graph else None, "kinds": ("describe",), "parallel": 2}
+                 "graph_dir": graph if has_graph else None, "kinds": ("describe",), "in_turns": True,
+                 "route_media": False}
         share = -(-_open_slots(app, "describe") // max(1, n_workers))
         summary = run_simulated_crowd(base, max_tasks={"describe": share + 1}, **crowd)
         if summary["qualified"] and _open_slots(app, "describe"):
@@ -356,7 +438,7 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
         if followers > 0 and has_graph and summary["stored"]["describe"]:
             _publish_follows(app, region, followers=followers, per_route=follows_per_route)
             follow = run_simulated_followers(base, n_workers=n_workers, seed=seed, graph_dir=graph,
-                                             oracle=app_oracle(app), secret=app.config["SECRET_KEY"], parallel=2,
+                                             oracle=app_oracle(app), secret=app.config["SECRET_KEY"], in_turns=True,
                                              fetch_media=False)
     finally:
         server.shutdown()
@@ -392,6 +474,27 @@ def _print_problems(not_qualified: Mapping[str, list[str]], errors: Sequence[str
         print(f"simulated crowd: {wid} did not qualify: {' '.join(reasons) or 'no reason given'}", file=sys.stderr)
     for e in errors:
         print(f"simulated crowd error: {e}", file=sys.stderr)
+
+
+def _lazy_commits(app) -> None:
+    """On PostgreSQL, let this pass's own app commit without waiting for the disk (``synchronous_commit = off``).
+
+    A follow walk commits once a step; waiting for the WAL flush each time was a
+    large part of a step. A crash loses at most the last moment of simulated
+    submissions, never consistency, and a rerun makes them again; the apps that
+    serve people keep PostgreSQL's default.
+    """
+    engine = app.extensions["t2n_db"]["engine"]
+    if engine.dialect.name != "postgresql":
+        return
+
+    @sa.event.listens_for(engine, "connect")
+    def _no_flush_wait(dbapi_conn, _record) -> None:
+        with dbapi_conn.cursor() as cur:
+            cur.execute("SET synchronous_commit TO off")
+        dbapi_conn.commit()
+
+    engine.dispose()  # the connections the import opened reconnect with it
 
 
 def _open_slots(app, kind: str) -> int:

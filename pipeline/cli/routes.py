@@ -43,6 +43,24 @@ def route_settings(args: argparse.Namespace, cfg: RegionConfig | None) -> Routes
     return settings
 
 
+def environment_locations(graph, cfg: RegionConfig | None):
+    """The node ids a route may start and end at: those the panos stage will image, or None (all).
+
+    With ``[panos] spacing_m`` > 0 the panos stage images one location about every
+    ``spacing_m`` metres of road (``pipeline.envgraph.thin_chains``); drawing the
+    ends among them keeps the environment as sparse as asked whatever the route count.
+    """
+    from pipeline.envgraph import thin_chains
+
+    spacing = float((cfg.section("panos") if cfg else {}).get("spacing_m", 0.0) or 0.0)
+    if spacing <= 0:
+        return None
+    import numpy as np
+
+    keep = thin_chains(graph.nodes.sort_values("node_id"), graph.edges, spacing)
+    return np.flatnonzero(keep)
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -60,8 +78,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("Pass --out FILE.jsonl (or --region NAME) to say where the routes go.")
     graph = CityGraph.read(graph_dir)
     region = (cfg.name if cfg else None) or graph.stats.get("region") or Path(graph_dir).resolve().parent.name
+    endpoints = environment_locations(graph, cfg)
     routes, labels, reasons = stage.sample_routes(graph, settings.n, settings=settings, region=region,
-                                                  progress=not args.quiet)
+                                                  progress=not args.quiet, endpoints=endpoints)
     write_jsonl(out, routes)
     if not args.no_plot:
         plot_graph(
@@ -73,8 +92,10 @@ def run(args: argparse.Namespace) -> int:
     unrouted = reasons.get("too_long_straight_line", 0) + reasons.get("too_long_landmarks", 0)
     stage.log.info(
         "Sampled %s routes from %s nodes (median %.0f m, %.0f-%.0f m; %s pairs rejected after A*, "
-        "%s too long without it) -> %s",
+        "%s too long without it%s) -> %s",
         f"{len(routes):,}", f"{len(graph.nodes):,}", np.median(lengths), lengths.min(), lengths.max(),
-        f"{sum(reasons.values()) - unrouted:,}", f"{unrouted:,}", out,
+        f"{sum(reasons.values()) - unrouted:,}", f"{unrouted:,}",
+        "" if endpoints is None else f"; ends among the {len(endpoints):,} panorama locations of [panos] spacing_m",
+        out,
     )
     return 0

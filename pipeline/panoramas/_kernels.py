@@ -26,12 +26,19 @@ free). The tuples, all assembled by ``render.render_panorama``:
 - ``hits = (out, col_sign, col_sign_d, col_sign_rows, px_bld)``: the outputs:
   the image, per column the nearest sign, its distance and how many sign pixels
   the column shows, and per pixel the building index.
+
+``cut_views`` is the ``panos`` stage's view cutter (any provider's panorama):
+``navigation.projection.four_views`` of a panorama rolled to a heading, with
+``cut_view`` sampling each view in one pass and without the rolled copy,
+pixel for pixel the same.
 """
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+
+from navigation.projection import VIEW_YAWS_DEG, _sample_map, four_views, roll_columns, roll_to_heading
 
 # What a pixel shows (``kbuf``).
 K_NONE, K_WALL, K_CROWN, K_TRUNK, K_BOARD, K_POLE = 0, 1, 2, 3, 4, 5
@@ -408,16 +415,47 @@ def _tree_rgb(kind, k, z, o, trees):
 
 
 @numba.njit(cache=True, inline="always")
-def _ground_rgb(c, tp, px_m, cam, env):
-    """The street surface seen by column ``c`` at a pitch below the horizon; returns ``(r, g, b, distance)``."""
-    sin_az, cos_az, _, _, cam_h, cam_x, cam_y = cam
+def _value_noise_memo(x, y, seed, memo):
+    """``_value_noise(x, y, seed)``, keeping the last lattice cell's four hashes in ``memo``.
+
+    ``memo`` is ``(ix, iy, a, b, c, d)`` as float64 (start with ``ix`` nan);
+    neighbouring pixels mostly fall in the same cell, so most calls hash nothing.
+    The value is the same as ``_value_noise``'s.
+    """
+    ix = int(np.floor(x))
+    iy = int(np.floor(y))
+    fx = x - ix
+    fy = y - iy
+    fx = fx * fx * (3.0 - 2.0 * fx)
+    fy = fy * fy * (3.0 - 2.0 * fy)
+    if not (memo[0] == ix and memo[1] == iy):
+        memo[0] = ix
+        memo[1] = iy
+        memo[2] = _hash2(ix, iy, seed)
+        memo[3] = _hash2(ix + 1, iy, seed)
+        memo[4] = _hash2(ix, iy + 1, seed)
+        memo[5] = _hash2(ix + 1, iy + 1, seed)
+    a = memo[2]
+    b = memo[3]
+    c = memo[4]
+    d = memo[5]
+    return (a + (b - a) * fx) * (1.0 - fy) + (c + (d - c) * fx) * fy
+
+
+@numba.njit(cache=True, inline="always")
+def _ground_rgb(c, g, amp, cam, env, memo):
+    """The street surface seen by column ``c`` on a row whose ray meets the ground ``g`` metres away.
+
+    ``amp`` is the row's grain amplitude and ``memo`` the noise's cell memo
+    (``_value_noise_memo``); returns ``(r, g, b)``.
+    """
+    sin_az, cos_az, _, _, _, cam_x, cam_y = cam
     ground, g_res, g_pal, _, _, _, _, _ = env
     N = ground.shape[0]
     g0 = N / 2.0
     cr = 0.0
     cg = 0.0
     cb = 0.0
-    g = -cam_h / tp
     gx = g * sin_az[c]
     gy = g * cos_az[c]
     # Bilinear blend of the four nearest raster cells: smooth kerbs.
@@ -438,13 +476,12 @@ def _ground_rgb(c, tp, px_m, cam, env):
             cr += wgt * g_pal[cls, 0]
             cg += wgt * g_pal[cls, 1]
             cb += wgt * g_pal[cls, 2]
-    amp = 0.05 * max(0.0, 1.0 - g * px_m / 0.15)
     if amp > 0.0:  # smooth value noise in world metres: the grain of the surface
-        n = _value_noise((cam_x + gx) * 2.5, (cam_y + gy) * 2.5, 7) - 0.5
+        n = _value_noise_memo((cam_x + gx) * 2.5, (cam_y + gy) * 2.5, 7, memo) - 0.5
         cr += amp * n
         cg += amp * n
         cb += amp * n
-    return cr, cg, cb, g
+    return cr, cg, cb
 
 
 @numba.njit(cache=True)
@@ -464,8 +501,18 @@ def _shade(hits, frame, cam, facades, signs, tex, trees, env):
     _, _, _, sky, sky_col, sky_hor, sun, fog_m = env
     H, W = zbuf.shape
     px_m = 2.0 * np.pi / W  # angular size of a pixel, radians
+    memo = np.full(6, np.nan)  # the ground grain's last noise cell
     for r in range(H):
         tp = tanp[r]
+        # Below the horizon every column of the row meets the ground at the same distance:
+        # its haze and grain amplitude are the row's.
+        g_row = 0.0
+        g_fog = 0.0
+        g_amp = 0.0
+        if tp < 0.0:
+            g_row = -cam_h / tp
+            g_fog = 1.0 - np.exp(-g_row / fog_m)
+            g_amp = 0.05 * max(0.0, 1.0 - g_row * px_m / 0.15)
         for c in range(W):
             kind = kbuf[r, c]
             pid = idbuf[r, c]
@@ -474,6 +521,7 @@ def _shade(hits, frame, cam, facades, signs, tex, trees, env):
             cg = 0.0
             cb = 0.0
             dist = 0.0
+            on_ground = False
             px_bld[r, c] = -1
             if kind == K_WALL:  # ---- a wall, and maybe a sign on it
                 w = p_wall[pid]
@@ -506,17 +554,80 @@ def _shade(hits, frame, cam, facades, signs, tex, trees, env):
                 cr, cg, cb = 0.22, 0.23, 0.24
                 dist = s
             elif tp < 0.0:  # ---- the ground
-                cr, cg, cb, dist = _ground_rgb(c, tp, px_m, cam, env)
+                cr, cg, cb = _ground_rgb(c, g_row, g_amp, cam, env, memo)
+                on_ground = True
             else:  # ---- the sky: a precomputed dome, fixed to compass directions
                 q = sky_col[c]
                 out[r, c, 0] = sky[r, q, 0]
                 out[r, c, 1] = sky[r, q, 1]
                 out[r, c, 2] = sky[r, q, 2]
                 continue
-            f = 1.0 - np.exp(-dist / fog_m)
+            f = g_fog if on_ground else 1.0 - np.exp(-dist / fog_m)
             cr = _mix(cr, sky_hor[0], f)
             cg = _mix(cg, sky_hor[1], f)
             cb = _mix(cb, sky_hor[2], f)
             out[r, c, 0] = min(255.0, max(0.0, cr * 255.0 + 0.5))
             out[r, c, 1] = min(255.0, max(0.0, cg * 255.0 + 0.5))
             out[r, c, 2] = min(255.0, max(0.0, cb * 255.0 + 0.5))
+
+
+@numba.njit(cache=True)
+def cut_view(equi, shift, smap, out):
+    """Sample a perspective view of ``equi`` rolled ``shift`` columns to the left, into ``out``.
+
+    ``equi`` is H x W x 3 uint8 (C-contiguous, as ``out``) and ``smap`` the bilinear map of one view geometry,
+    ``navigation.projection._sample_map``'s ``(x0, x1, y0, y1, wx, wy)``. The
+    result equals ``projection._bilinear(np.roll(equi, -shift, axis=1), *smap)``
+    bit for bit: the same float32 operations in the same order, rounded half to even.
+    """
+    x0, x1, y0, y1, wx, wy = smap
+    W = equi.shape[1]
+    C = 3  # a constant: the channel loop unrolls (a third faster than equi.shape[2])
+    src = equi.reshape(-1)  # flat offsets: a third of the index arithmetic of equi[r, c, k]
+    dst = out.reshape(-1)
+    one = np.float32(1.0)
+    lo = np.float32(0.0)
+    hi = np.float32(255.0)
+    q = 0
+    for i in range(x0.shape[0]):
+        for j in range(x0.shape[1]):
+            a = x0[i, j] + shift  # both in [0, W): one wrap at most
+            if a >= W:
+                a -= W
+            b = x1[i, j] + shift
+            if b >= W:
+                b -= W
+            p00 = (y0[i, j] * W + a) * C
+            p01 = (y0[i, j] * W + b) * C
+            p10 = (y1[i, j] * W + a) * C
+            p11 = (y1[i, j] * W + b) * C
+            fx = wx[i, j, 0]
+            fy = wy[i, j, 0]
+            gx = one - fx
+            gy = one - fy
+            for k in range(C):
+                top = np.float32(src[p00 + k]) * gx + np.float32(src[p01 + k]) * fx
+                bot = np.float32(src[p10 + k]) * gx + np.float32(src[p11 + k]) * fx
+                dst[q + k] = np.uint8(min(hi, max(lo, np.rint(top * gy + bot * fy))))
+            q += C
+
+
+def cut_views(equi: np.ndarray, from_centre_deg: float, to_centre_deg: float, *, fov_deg: float,
+              size: int) -> dict[str, np.ndarray]:
+    """The four views at ``to_centre_deg`` of a panorama centred on ``from_centre_deg``.
+
+    The same pixels as ``four_views(roll_to_heading(equi, from, to), ...)``,
+    cut in one numba pass per view from the panorama itself (``cut_view``:
+    the roll is an offset of the sampling map), about 7x faster.
+    """
+    if equi.ndim != 3 or equi.shape[2] != 3 or equi.dtype != np.uint8 or not 0.0 < fov_deg < 180.0:
+        return four_views(roll_to_heading(equi, from_centre_deg=from_centre_deg, to_centre_deg=to_centre_deg),
+                          fov_deg=fov_deg, size=size)
+    H, W = equi.shape[:2]
+    shift = int(np.rint(roll_columns(from_centre_deg, to_centre_deg, W))) % W  # as roll_to_heading rounds it
+    src = np.ascontiguousarray(equi)
+    views = {}
+    for name, yaw in VIEW_YAWS_DEG.items():
+        views[name] = np.empty((size, size, 3), np.uint8)
+        cut_view(src, shift, _sample_map(W, H, yaw, 0.0, float(fov_deg), size, size), views[name])
+    return views

@@ -23,10 +23,11 @@ nodes with a panorama, the others contracted out; pipeline/envgraph.py), plus
 last, only by a run that went through every node, so it is the file for Make
 to depend on).
 
-Crash safety: every image is written to ``.tmp/``, decoded to prove it is whole
-and renamed into place; only then is its record appended to the journal (written
-through to the OS at once, fsync'ed in groups every ``JOURNAL_SYNC_S``; set
-``durable = true`` to fsync every image too, against power cuts). A run killed
+Crash safety: every image is written to ``.tmp/``, read back (byte for byte the
+encoder's output) to prove it is whole and renamed into place; only then is its
+record appended to the journal (written through to the OS at once, fsync'ed in
+groups every ``JOURNAL_SYNC_S``; set ``durable = true`` to fsync every image
+too, against power cuts). A run killed
 at any point, even by SIGKILL, is resumed by running the same command: finished
 images are kept, the index is rebuilt from the journal, and only what is missing
 is fetched. Settings an image depends on (size, views, provider, radius) are
@@ -59,11 +60,11 @@ from tqdm import tqdm
 from core.errors import EmptyRegionError, ProviderError, Talk2NavError
 from core.geo import haversine_m
 from core.io import write_json, write_jsonl, write_parquet
-from navigation.projection import four_views, roll_to_heading
 
 from ..artifacts import PANO_INDEX_SCHEMA, PANO_VIEWS, read_edges, read_nodes, read_routes
 from ..envgraph import Coverage
-from ._http import BadImageError, run_bounded, scrub, verify_image_bytes, verify_image_file
+from ._http import BadImageError, run_bounded, scrub, verify_image_bytes
+from ._kernels import cut_views
 from .base import OutputWriteError, PanoRequest, PanoResult, PanosConfig
 from .environment import (  # noqa: F401  (NodeJob, jobs_from_routes: the stage's job API, used by tests)
     NodeJob,
@@ -540,8 +541,7 @@ def process_job(ctx: _Context, job: NodeJob) -> dict:
     sha, size = write_image(ctx.out_dir, rel, equi, cfg)  # the node's one panorama, as the provider gave it
     for h in job.headings:
         pid = pano_id_for(cfg.provider, job.node_id, h)
-        views = four_views(roll_to_heading(equi, from_centre_deg=yaw, to_centre_deg=float(h)),
-                           fov_deg=cfg.view_fov_deg, size=cfg.view_size)
+        views = cut_views(equi, yaw, float(h), fov_deg=cfg.view_fov_deg, size=cfg.view_size)
         shard = rel.rsplit("/", 1)[0]
         rel_views = {v: f"{shard}/{pid}.{v}.{cfg.image_format}" for v in PANO_VIEWS}
         sizes = {"path": size}
@@ -633,8 +633,10 @@ def _write_bytes(fh, data: bytes) -> None:
 def write_image(out_dir: Path, rel: str, arr: np.ndarray, cfg: PanosConfig) -> tuple[str, int]:
     """Encode ``arr`` and place it at ``out_dir/rel`` atomically; return the file's sha256 and size.
 
-    The bytes go to ``out_dir/.tmp``, are decoded back with Pillow to prove the
-    file is whole, and renamed; on any error nothing is left behind. With
+    The bytes go to ``out_dir/.tmp``, are read back and compared with what the
+    encoder gave to prove the file is whole, and renamed; on any error nothing
+    is left behind. (The check used to decode the file with Pillow: the same
+    proof for bytes Pillow has just encoded, at 30x the cost.) With
     ``durable = true`` each file is also fsync'ed before the rename (safe
     against power cuts, at one disk flush per file).
     """
@@ -650,7 +652,7 @@ def write_image(out_dir: Path, rel: str, arr: np.ndarray, cfg: PanosConfig) -> t
             fh.flush()
             if cfg.durable:
                 os.fsync(fh.fileno())
-        verify_image_file(tmp)
+        _check_written(tmp, data)
         os.replace(tmp, final)
     except OSError as e:
         with contextlib.suppress(OSError):
@@ -662,6 +664,15 @@ def write_image(out_dir: Path, rel: str, arr: np.ndarray, cfg: PanosConfig) -> t
         msg = f"{str(final)!r} did not read back as a whole image after writing ({e}); is the disk failing?"
         raise OutputWriteError(msg) from None
     return hashlib.sha256(data).hexdigest(), len(data)
+
+
+def _check_written(path: Path, data: bytes) -> None:
+    """Raise ``BadImageError`` unless the file at ``path`` holds exactly ``data``."""
+    with open(path, "rb") as fh:
+        back = fh.read(len(data) + 1)
+    if back != data:
+        msg = f"{len(back):,} bytes read back of the {len(data):,} written, differing"
+        raise BadImageError(msg)
 
 
 def _size(path: Path) -> int:
@@ -723,21 +734,24 @@ def write_outputs(jobs: list[NodeJob], routes: list[dict], state: State, cfg: Pa
     env = stats = None
     if graph is not None:
         env, stats = write_environment(df, graph[0], graph[1], routes, out_dir)
-    kept = set(df["pano_id"].tolist())
+    # (node, whole-degree heading) -> pano_id of the indexed images: 10,714 routes pass 2 million
+    # route nodes, so they are looked up by key, not by formatting every id.
+    kept = {(n, heading_key(h)): pid for n, h, pid in
+            zip(df["node_id"].tolist(), df["heading_deg"].tolist(), df["pano_id"].tolist())}
     asked = {j.node_id for j in jobs}
     sequences = []
     missing_recs: dict[tuple[str, int], dict] = {}
     for r in routes:
-        ids = []
-        for n, h in zip(r["nodes"], r["headings_deg"]):
-            pid = pano_id_for(cfg.provider, int(n), heading_key(h))
-            ids.append(pid if pid in kept else None)
-            if pid in kept or int(n) not in asked or state.done(pid, out_dir):
+        nodes_r = [int(x) for x in r["nodes"]]
+        keys = list(zip(nodes_r, _heading_keys(r["headings_deg"])))
+        ids = [kept.get(k) for k in keys]
+        for (n, h), pid in zip(keys, ids):
+            if pid is not None or n not in asked or state.done(pano_id_for(cfg.provider, n, h), out_dir):
                 continue  # imaged, not asked for (thinned out by spacing_m or coverage), or merged onto a neighbour
-            key = (r["route_id"], int(n))
+            key = (r["route_id"], n)
             if key not in missing_recs:
-                missing_recs[key] = _missing_record(r["route_id"], int(n), state)
-        seq = {"route_id": r["route_id"], "nodes": [int(x) for x in r["nodes"]], "pano_ids": ids}
+                missing_recs[key] = _missing_record(r["route_id"], n, state)
+        seq = {"route_id": r["route_id"], "nodes": nodes_r, "pano_ids": ids}
         if env is not None:
             seq["env_nodes"] = env.env_ids(r["nodes"])
         sequences.append(seq)
@@ -748,6 +762,11 @@ def write_outputs(jobs: list[NodeJob], routes: list[dict], state: State, cfg: Pa
     if stats is not None:
         out["environment"] = stats
     return out
+
+
+def _heading_keys(headings) -> list[int]:
+    """``heading_key`` of every heading at once (``np.rint`` rounds half to even, as ``round`` does)."""
+    return np.mod(np.rint(np.asarray(headings, dtype=float)).astype(np.int64), 360).tolist()
 
 
 def _missing_record(route_id: str, node: int, state: State) -> dict:

@@ -165,3 +165,26 @@ def test_the_panos_stage_writes_the_environment_and_every_node_has_its_files(tmp
     route_nodes = np.asarray(sorted(on))
     for n in off["node_id"].tolist():
         assert haversine_m(lat[n], lon[n], lat[route_nodes], lon[route_nodes]).min() < 40.0 + 1.0
+
+
+def test_routes_drawn_among_the_panorama_locations_leave_the_environment_as_sparse_as_asked(helsinki_graph):
+    """The routes stage draws route ends among the thinned locations: 60 routes add no panorama node."""
+    from types import SimpleNamespace
+
+    from pipeline.cli.routes import environment_locations
+
+    nodes = helsinki_graph.nodes.sort_values("node_id").reset_index(drop=True)
+    edges = helsinki_graph.edges
+    cfg = SimpleNamespace(section=lambda name: {"spacing_m": 25.0} if name == "panos" else {})
+    ends = environment_locations(helsinki_graph, cfg)
+    assert np.array_equal(ends, np.flatnonzero(thin_chains(nodes, edges, 25.0)))
+    assert environment_locations(helsinki_graph, SimpleNamespace(section=lambda name: {})) is None
+    s = RoutesConfig(n=60, seed=1, min_length_m=400.0)
+    routes, _, _ = sample_routes(helsinki_graph, 60, settings=s, progress=False, endpoints=ends)
+    assert {int(x) for r in routes for x in (r["nodes"][0], r["nodes"][-1])} <= set(ends.tolist())
+    assert np.array_equal(select_locations(nodes, edges, routes, Coverage(spacing_m=25.0)), ends)
+    # Without the restriction, the same count of routes anchors its ends and densifies the environment.
+    free, _, _ = sample_routes(helsinki_graph, 60, settings=s, progress=False)
+    assert len(select_locations(nodes, edges, free, Coverage(spacing_m=25.0))) > len(ends)
+    # Every route is still a valid path of the same sampler (the ends restricted, nothing else).
+    assert all(s.min_length_m <= r["length_m"] <= s.max_length_m for r in routes)
