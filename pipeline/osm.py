@@ -582,7 +582,8 @@ def resolve_sources(cfg: RegionConfig) -> list[Path]:
         for setting, name in names:
             p = Path(name).expanduser()
             if not p.is_absolute() and cfg.path is not None:
-                p = (cfg.path.parent / p).resolve()
+                p = cfg.path.parent / p
+            p = p.resolve()  # one spelling per file: the duplicate check and the record name the real file
             if not p.exists():
                 msg = f"{cfg._where()} [source] {setting} {str(p)!r} does not exist; fix the path."
                 raise InputFileError(msg)

@@ -237,7 +237,7 @@ def test_the_graph_stage_builds_from_every_recorded_file(tmp_path):
     paths = RegionPaths(tmp_path / "data" / "two-files")
     stats = json.loads(paths.graph_stats.read_text())
     assert stats["nodes"] > 100
-    assert str(bld_f) in stats["source"] and str(roads_f) in stats["source"]
+    assert str(bld_f.resolve()) in stats["source"] and str(roads_f.resolve()) in stats["source"]
     # The footprints come from the buildings file (the roads extract alone has next to none).
     assert len(pd.read_parquet(paths.buildings)) > len(load_osm(roads_f).buildings) + 1000
 
