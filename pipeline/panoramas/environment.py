@@ -142,6 +142,10 @@ def check_density(stats: dict, spacing_m: float) -> None:
         raise GraphTooSmallError(msg)
 
 
+#: Routes drawn in colour on ``env/map.png``.
+PLOTTED_ROUTES = 40
+
+
 def plot_environment(out_dir: Path, nodes: pd.DataFrame, edges: pd.DataFrame, routes: list[dict],
                      title: str = "") -> Path | None:
     """Draw ``env/map.png``: the city graph in grey, the panorama nodes and the routes on the environment graph."""
@@ -167,8 +171,13 @@ def plot_environment(out_dir: Path, nodes: pd.DataFrame, edges: pd.DataFrame, ro
     on[[int(n) for r in routes for n in r["nodes"]]] = True
     off = g[~on[g]]
     ax.scatter(x[off], y[off], s=3, c="#1f4e79", zorder=2, label=f"panorama off the routes ({len(off):,})")
+    drawn = routes[:PLOTTED_ROUTES]
+    if len(routes) > len(drawn):  # the panoramas of the routes not drawn, so the map still shows every node
+        rest = g[on[g]]
+        ax.scatter(x[rest], y[rest], s=3, c="#7f9fbf", zorder=2,
+                   label=f"panorama on a route ({len(rest):,}; {len(drawn)} of {len(routes):,} routes drawn)")
     cmap = plt.get_cmap("tab20")
-    for i, r in enumerate(routes[:40]):
+    for i, r in enumerate(drawn):
         idx = g[np.asarray(env.env_ids(r["nodes"]), dtype=np.int64)]
         ax.plot(x[idx], y[idx], "o-", color=cmap(i % 20), ms=2.5, lw=1.4, zorder=3)
     ax.set_aspect("equal")
