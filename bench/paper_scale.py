@@ -474,7 +474,9 @@ def growth(results: list[dict], full_routes: int) -> dict:
         k, ab = fit_exponent(xs, ys), fit_affine(xs, ys)
         k_cpu = fit_exponent(*_points(results, stage, "cpu_s"))
         proj = None
-        if xs:  # the larger of the power law from the largest fraction and the fixed-plus-per-route line
+        if full_routes in xs:  # measured, not projected
+            proj = ys[xs.index(full_routes)]
+        elif len(xs) >= 2:  # the larger of the power law from the largest fraction and the fixed-plus-per-route line
             last = max(range(len(xs)), key=xs.__getitem__)
             proj = ys[last] * (full_routes / xs[last]) ** max(k or 0.0, 0.0)
             if ab is not None:
@@ -482,8 +484,10 @@ def growth(results: list[dict], full_routes: int) -> dict:
         out[stage] = {"routes": xs, "wall_s": ys, "exponent": k, "cpu_exponent": k_cpu,
                       "fixed_s": ab[0] if ab else None, "per_route_ms": 1e3 * ab[1] if ab else None,
                       "projected_s": proj}
-    if names:  # the total projected stage by stage: each stage grows at its own rate
-        out["total"]["projected_s"] = sum(out[s]["projected_s"] for s in names if out[s]["projected_s"] is not None)
+    if names and all(out[s]["projected_s"] is not None for s in names):  # stage by stage: each at its own rate
+        out["total"]["projected_s"] = sum(out[s]["projected_s"] for s in names)
+    elif names:  # one fraction below the full count: no growth to project with
+        out["total"]["projected_s"] = None
     return out
 
 
