@@ -409,8 +409,10 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
     demo come from ``simulate-rank``.
 
     Every error and every failed qualification is printed (one line each, to
-    stderr) and counted in the summary line. The exit code is 1 when the pass
-    achieved nothing: no description stored, or no walk when followers were asked for.
+    stderr) and counted in the summary line. The exit code is 1 when the app ends
+    with nothing to export: no description stored (in this pass or an earlier one
+    on the same database), or no walk when followers were asked for. A rerun whose
+    describe tasks were all done exports what the app holds.
     """
     os.environ.setdefault("REGION", region)
     logging.getLogger("werkzeug").setLevel(logging.WARNING)  # one line per request is noise here
@@ -446,9 +448,11 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
     errors = summary["errors"] + follow["errors"]
     _print_problems(summary["not_qualified"], errors)
     stored = summary["stored"]["describe"]
-    counts = _export_to(app, region, out) if stored else {"descriptions": 0, "follows": 0}
+    # A rerun on a database whose describe tasks were all done stores nothing new: it exports what the app holds.
+    held = stored or _slots(app, "describe", "submitted")
+    counts = _export_to(app, region, out) if held else {"descriptions": 0, "follows": 0}
     rows = ([r for r in json.loads((out / "follows_summary.json").read_text())["rows"] if r["level"] == "all"]
-            if stored else [])
+            if held else [])
     row = "; ".join(f"{r['source']}: SPL {100 * r['spl']:.1f}%, NE {r['ne_m']:,.1f} m, SR {100 * r['success']:.1f}%"
                     for r in rows) or "no walks"
     log.info("Simulated crowd pass through the app: %s of %s workers qualified, %s route descriptions stored, %s walks "
@@ -456,11 +460,11 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
              "Human-row stand-in: %s", f"{summary['qualified']:,}", f"{n_workers:,}", f"{stored:,}",
              f"{follow['stored']:,}", f"{follow['wrong_turns']:,}", f"{len(errors):,}", f"{counts['descriptions']:,}",
              f"{counts['follows']:,}", out, row)
-    if not stored:
+    if not counts["descriptions"]:
         print(f"error: the simulated crowd stored no route description ({summary['qualified']:,} of {n_workers:,} "
               f"workers qualified, {len(errors):,} errors, printed above).", file=sys.stderr)
         return 1
-    if followers > 0 and has_graph and not follow["stored"]:
+    if followers > 0 and has_graph and not follow["stored"] and not counts["follows"]:
         print(f"error: the simulated followers walked no description ({follow.get('qualified', 0):,} of "
               f"{n_workers:,} qualified; a follower never walks a route it described, so at least two describers "
               f"must qualify; {len(errors):,} errors, printed above).", file=sys.stderr)
@@ -499,10 +503,15 @@ def _lazy_commits(app) -> None:
 
 def _open_slots(app, kind: str) -> int:
     """How many slots of ``kind`` are still open in the app's database."""
+    return _slots(app, kind, "open")
+
+
+def _slots(app, kind: str, status: str) -> int:
+    """How many slots of ``kind`` have ``status`` (open, leased, submitted, ...) in the app's database."""
     s = app.extensions["t2n_db"]["sessionmaker"]()
     try:
         return int(s.scalar(sa.select(sa.func.count()).select_from(Assignment)
-                            .where(Assignment.kind == kind, Assignment.status == "open")) or 0)
+                            .where(Assignment.kind == kind, Assignment.status == status)) or 0)
     finally:
         s.close()
 

@@ -182,3 +182,14 @@ def test_a_pass_prints_every_error_and_goes_on(tmp_path, monkeypatch, capsys):
     # sim-002 fails in the describe pass, in the mop-up, and when it follows (its qualification route too).
     assert errors and all("sim-002: the route page went away" in e for e in errors), captured.err
     assert (tmp_path / "crowd" / "descriptions.jsonl").read_text().strip()
+
+
+def test_a_second_pass_on_a_finished_database_exports_what_it_holds(tmp_path, monkeypatch, capsys):
+    """`make demo` again after a config change: every describe slot is done, so nothing new, and that is no error."""
+    assert _crowd_pass(tmp_path, monkeypatch, gold=False, n_workers=5) == 0
+    first = (tmp_path / "crowd" / "descriptions.jsonl").read_text()
+    (tmp_path / "crowd" / "descriptions.jsonl").unlink()
+    assert _crowd_pass(tmp_path, monkeypatch, gold=False, n_workers=5) == 0
+    assert "error:" not in capsys.readouterr().err
+    again = (tmp_path / "crowd" / "descriptions.jsonl").read_text()
+    assert again.strip() and len(again.splitlines()) == len(first.splitlines())
