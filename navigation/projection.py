@@ -63,12 +63,12 @@ def perspective(
         raise ValueError(msg)
     width, height = int(width), int(height)
     H, W = equi.shape[:2]
-    x0, x1, y0, y1, wx, wy = _sample_map(W, H, float(yaw_deg), float(pitch_deg), float(fov_deg), width, height)
+    x0, x1, y0, y1, wx, wy = sample_map(W, H, float(yaw_deg), float(pitch_deg), float(fov_deg), width, height)
     return _bilinear(equi, x0, x1, y0, y1, wx, wy)
 
 
 @functools.lru_cache(maxsize=64)
-def _sample_map(W: int, H: int, yaw_deg: float, pitch_deg: float, fov_deg: float, width: int, height: int):
+def sample_map(W: int, H: int, yaw_deg: float, pitch_deg: float, fov_deg: float, width: int, height: int):
     """Return the bilinear sampling indices and weights of one view geometry.
 
     They depend only on the panorama size and the view parameters, never on the

@@ -38,7 +38,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from navigation.projection import VIEW_YAWS_DEG, _sample_map, four_views, roll_columns, roll_to_heading
+from navigation.projection import VIEW_YAWS_DEG, four_views, roll_columns, roll_to_heading, sample_map
 
 # What a pixel shows (``kbuf``).
 K_NONE, K_WALL, K_CROWN, K_TRUNK, K_BOARD, K_POLE = 0, 1, 2, 3, 4, 5
@@ -576,7 +576,7 @@ def cut_view(equi, shift, smap, out):
     """Sample a perspective view of ``equi`` rolled ``shift`` columns to the left, into ``out``.
 
     ``equi`` is H x W x 3 uint8 (C-contiguous, as ``out``) and ``smap`` the bilinear map of one view geometry,
-    ``navigation.projection._sample_map``'s ``(x0, x1, y0, y1, wx, wy)``. The
+    ``navigation.projection.sample_map``'s ``(x0, x1, y0, y1, wx, wy)``. The
     result equals ``projection._bilinear(np.roll(equi, -shift, axis=1), *smap)``
     bit for bit: the same float32 operations in the same order, rounded half to even.
     """
@@ -629,5 +629,5 @@ def cut_views(equi: np.ndarray, from_centre_deg: float, to_centre_deg: float, *,
     views = {}
     for name, yaw in VIEW_YAWS_DEG.items():
         views[name] = np.empty((size, size, 3), np.uint8)
-        cut_view(src, shift, _sample_map(W, H, yaw, 0.0, float(fov_deg), size, size), views[name])
+        cut_view(src, shift, sample_map(W, H, yaw, 0.0, float(fov_deg), size, size), views[name])
     return views
