@@ -59,7 +59,7 @@ from pipeline.config import REGIONS_DIR, dataclass_from_section, load_region
 from ._data import check_unit, load_index, load_sequences, read_image_rgb, region_of
 from ._errors import TooFewImagesError
 from .config import CRITERIA, PairsConfig, TrainConfig
-from .groups import grouped_pairs, independent_pairs
+from .groups import EXACT_MAX, grouped_pairs, independent_pairs
 from .holdout import Holdout, held_out_views
 from .simulate import salience_parts
 
@@ -69,8 +69,8 @@ __all__ = ["CRITERIA", "EXACT_MAX_IMAGES", "PairsConfig", "config_for", "osm_gol
 log = logging.getLogger(__name__)
 
 #: Up to this many images a region's admissible pairs are enumerated exactly,
-#: which also makes "too few pairs" exact; above it, rejection sampling.
-EXACT_MAX_IMAGES = 3000
+#: which also makes "too few pairs" exact; above it, rejection sampling (``ranking.groups``).
+EXACT_MAX_IMAGES = EXACT_MAX
 
 
 def _near_route_keys(node_ids: np.ndarray, sequences: list[dict], gap: int) -> np.ndarray:
@@ -119,30 +119,11 @@ def _sample_region(index, sequences, n_pairs: int, cfg: PairsConfig, rng: np.ran
             raise TooFewImagesError(msg)
         pick = rng.choice(n_ok, size=n_pairs, replace=False)
         return i[ok][pick], j[ok][pick], n_ok
-    # Large pool: draw in vectorised batches, keep admissible unseen pairs.
-    seen: set[int] = set()
-    out_i, out_j = [], []
-    tries, max_tries = 0, 50 * n_pairs + 10_000
-    while len(out_i) < n_pairs and tries < max_tries:
-        m = 2 * (n_pairs - len(out_i)) + 64
-        a = rng.integers(0, n, m)
-        b = rng.integers(0, n, m)
-        tries += m
-        lo, hi = np.minimum(a, b), np.maximum(a, b)
-        keep = lo != hi
-        lo, hi = lo[keep], hi[keep]
-        ok, _ = _admissible(lo, hi, node, lat, lon, near_keys, cfg)
-        for x, y in zip(lo[ok].tolist(), hi[ok].tolist()):
-            key = x * n + y
-            if key not in seen and len(out_i) < n_pairs:
-                seen.add(key)
-                out_i.append(x)
-                out_j.append(y)
-    if len(out_i) < n_pairs:
-        msg = (f"Region {region!r}: found only {len(out_i):,} admissible pairs among {n:,} images after "
-               f"{tries:,} draws, fewer than the {n_pairs:,} asked; lower --n or add images.")
-        raise TooFewImagesError(msg)
-    return np.asarray(out_i), np.asarray(out_j), None
+    # Large pool: draw in vectorised batches, keep admissible unseen pairs (the same draws as before).
+    i, j = independent_pairs(np.arange(n, dtype=np.int64), n_pairs,
+                             lambda a, b: _admissible(a, b, node, lat, lon, near_keys, cfg)[0], rng,
+                             what=f"Region {region!r}")
+    return i, j, None
 
 
 def _sample_split(index, sequences, n_pairs: int, cfg: PairsConfig, rng: np.random.Generator, region: str,
