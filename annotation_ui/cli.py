@@ -115,7 +115,7 @@ def reward_for(kind: str) -> int:
 
 
 def make_follow_items(s, region: str, *, release_dir=None, split: str = "test", levels: tuple[int, ...] = (4,),
-                      per_route: int | None = None) -> str:
+                      per_route: int | None = None, share: float = 1.0) -> str:
     """Make (or refresh) the region's follow items; return the summary line. The caller commits."""
     cfg = current_app.config
     if release_dir:
@@ -123,7 +123,8 @@ def make_follow_items(s, region: str, *, release_dir=None, split: str = "test", 
                                                  levels=levels)
     else:
         rep = importer.follow_items_from_descriptions(s, region=region, data_dir=cfg["DATA_DIR"],
-                                                      reviews=tuple(cfg["FOLLOW_FROM_REVIEW"]), per_route=per_route)
+                                                      reviews=tuple(cfg["FOLLOW_FROM_REVIEW"]), per_route=per_route,
+                                                      share=share)
     return rep.summary()
 
 

@@ -42,6 +42,8 @@ from pipeline.artifacts import RegionPaths
 from pipeline.panoramas import render as pano_render
 from pipeline.panoramas.base import PanoRequest
 
+from .reloading import Reloading
+
 log = logging.getLogger(__name__)
 
 ON_DEMAND_DIR = "on_demand"
@@ -173,26 +175,14 @@ class RegionImagery:
         return target
 
 
-_CACHE: dict[tuple, RegionImagery] = {}
-_CACHE_LOCK = threading.Lock()
-
-
-def _mtime(p: Path) -> float:
-    try:
-        return p.stat().st_mtime
-    except OSError:
-        return 0.0
+_IMAGERY: Reloading[RegionImagery] = Reloading()
 
 
 def region_imagery(data_dir: str | Path, region: str) -> RegionImagery:
-    """Return the region's imagery (indexes read once per process, again when they change)."""
-    panos = RegionPaths.of(region, data_dir).panos_dir
-    key = (str(panos.resolve()), _mtime(panos / "index.parquet"), _mtime(panos / "sequences.jsonl"),
-           _mtime(panos / "summary.json"))
-    with _CACHE_LOCK:
-        hit = _CACHE.get(key)
-        if hit is None:
-            for k in [k for k in _CACHE if k[0] == key[0]]:
-                del _CACHE[k]
-            hit = _CACHE[key] = RegionImagery(data_dir, region)
-        return hit
+    """Return the region's imagery (indexes read once per process, again when they change: ``reloading``)."""
+
+    def files() -> tuple[Path, ...]:
+        panos = RegionPaths.of(region, data_dir).panos_dir
+        return panos / "index.parquet", panos / "sequences.jsonl", panos / "summary.json"
+
+    return _IMAGERY.get((str(data_dir), region), files, lambda _times: RegionImagery(data_dir, region))

@@ -14,6 +14,7 @@ Import is idempotent: items are keyed by (region, kind, key).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -504,9 +505,11 @@ class FollowReport:
     items: int = 0
     excluded: int = 0
     skipped: list[str] = field(default_factory=list)
+    not_sampled: int = 0
 
     def summary(self) -> str:
-        return (f"Made {self.items:,} follow items for region {self.region!r} ({len(self.skipped):,} skipped); "
+        sample = f", {self.not_sampled:,} descriptions outside the follow sample" if self.not_sampled else ""
+        return (f"Made {self.items:,} follow items for region {self.region!r} ({len(self.skipped):,} skipped{sample}); "
                 f"{self.excluded:,} describers kept off the instructions of routes they described.")
 
 
@@ -599,13 +602,25 @@ def _gold_length(graph, nodes: list[int], fallback: float) -> float:
     return float(fallback or 0.0)
 
 
+def in_follow_share(route_id: str, share: float) -> bool:
+    """Whether route ``route_id`` is in the follow sample of ``share`` (0..1): a hash of the id, no state.
+
+    A route in the sample at one share is in it at every larger share.
+    """
+    u = int.from_bytes(hashlib.sha256(f"follow-share:{route_id}".encode()).digest()[:8], "big") / 2.0**64
+    return u < share
+
+
 def follow_items_from_descriptions(s: Session, *, region: str, data_dir: str | Path,
                                    reviews: tuple[str, ...] = ("pending", "approved"),
-                                   per_route: int | None = None) -> FollowReport:
+                                   per_route: int | None = None, share: float = 1.0) -> FollowReport:
     """Make one follow item per stored route description in ``reviews`` (idempotent; the caller commits).
 
     ``per_route`` keeps only the first that many descriptions of each route (the
-    offline demo follows one per route to stay quick).
+    offline demo follows one per route to stay quick). ``share`` < 1 follows the
+    routes of a fixed sample, about that share of them (:func:`in_follow_share`:
+    the same routes whatever else is stored), as the paper measured its Human row
+    on a sample; the others are counted in the report as not sampled.
 
     The item's key is the description's export id (``desc-<assignment>``); its payload
     holds the instruction (D1 L1 D2 L2 ... as the curate stage assembles it), the
@@ -625,6 +640,9 @@ def follow_items_from_descriptions(s: Session, *, region: str, data_dir: str | P
     taken: dict[str, int] = defaultdict(int)
     for sub, item in rows:
         if per_route is not None and taken[item.key] >= per_route:
+            continue
+        if share < 1.0 and not in_follow_share(item.key, share):
+            rep.not_sampled += 1
             continue
         taken[item.key] += 1
         p = item.payload

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +40,8 @@ from navigation.evaluate import score_episode
 from navigation.graph import Graph
 from pipeline.artifacts import RegionPaths
 from pipeline.envgraph import EnvGraph
+
+from .reloading import Reloading
 
 N_MOVES = 8
 STOP = 8
@@ -199,13 +200,6 @@ class RegionGraph:
         return score_episode(self.graph, self.express(gold), self.express(pred), threshold_m=threshold_m, extra=extra)
 
 
-def _mtime(p: Path) -> float:
-    try:
-        return p.stat().st_mtime
-    except OSError:
-        return 0.0
-
-
 def _load(nodes_path: Path, edges_path: Path, env_dir: Path) -> RegionGraph:
     """Read the walk graph: the environment graph in ``env_dir`` when there is one, else the city graph."""
     try:
@@ -218,35 +212,29 @@ def _load(nodes_path: Path, edges_path: Path, env_dir: Path) -> RegionGraph:
         raise GraphMissingError(msg) from e
 
 
-_CACHE: dict[tuple, RegionGraph] = {}
-_PATHS: dict[tuple[str, str], tuple] = {}
-_LOCK = threading.Lock()
+_GRAPHS: Reloading[RegionGraph] = Reloading()
 
 
 def region_graph(data_dir: str | Path, region: str) -> RegionGraph:
-    """Load the region's walk graph once per process (reloaded when its files change).
+    """Load the region's walk graph once per process (reloaded when its files change: ``annotation_ui.reloading``).
 
     That is ``data/<region>/panos/env/`` (the environment graph) with the city
     graph's coordinates when the panos stage wrote it, else ``data/<region>/graph``.
     """
-    where = _PATHS.get((str(data_dir), region))
-    if where is None:  # every follow step asks: the paths are worked out once, the files' times checked each time
+
+    def files() -> tuple[Path, ...]:
         paths = RegionPaths.of(region, data_dir)
-        where = _PATHS[(str(data_dir), region)] = (paths.graph_dir, paths.nodes, paths.edges, paths.env_dir,
-                                                   str(paths.graph_dir.resolve()))
-    g, nodes_path, edges_path, env, resolved = where
-    key = (resolved, _mtime(nodes_path), _mtime(edges_path), _mtime(env / "nodes.parquet"),
-           _mtime(env / "edges.parquet"))
-    if not key[1] or not key[2]:
-        msg = f"Region {region!r} has no graph ({str(g)!r}); run the graph stage before publishing follow tasks."
-        raise GraphMissingError(msg)
-    with _LOCK:
-        hit = _CACHE.get(key)
-        if hit is None:
-            for k in [k for k in _CACHE if k[0] == key[0]]:
-                del _CACHE[k]
-            hit = _CACHE[key] = _load(nodes_path, edges_path, env)
-        return hit
+        return paths.nodes, paths.edges, paths.env_dir / "nodes.parquet", paths.env_dir / "edges.parquet"
+
+    def build(times: tuple[float, ...]) -> RegionGraph:
+        nodes, edges, env_nodes, _ = files()
+        if not times[0] or not times[1]:
+            msg = (f"Region {region!r} has no graph ({str(nodes.parent)!r}); run the graph stage before "
+                   "publishing follow tasks.")
+            raise GraphMissingError(msg)
+        return _load(nodes, edges, env_nodes.parent)
+
+    return _GRAPHS.get((str(data_dir), region), files, build)
 
 
 def sector_of(rel_deg: float) -> int:

@@ -40,6 +40,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --through-app: simulated followers per followed description (0: no follow pass)")
     p.add_argument("--follows-per-route", type=int, default=1,
                    help="with --through-app: descriptions of each route that are followed (0: all)")
+    p.add_argument("--follow-share", type=float, default=None,
+                   help="with --through-app: the share (0-1] of routes whose descriptions are followed, a fixed "
+                        "sample by route id (default: the region TOML's [crowd] follow_share, else 1: every route)")
+    p.add_argument("--server-processes", type=int, default=None,
+                   help="with --through-app: app server processes (default: one per core, at most 4, on "
+                        "PostgreSQL; one on SQLite)")
 
 
 def main(argv: list[str] | None = None) -> int:

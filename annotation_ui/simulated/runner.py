@@ -36,11 +36,11 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import sqlalchemy as sa
-from werkzeug.serving import make_server
 
+from core.errors import ConfigError
 from core.io import read_jsonl, write_jsonl
 from pipeline.artifacts import RegionPaths
-from pipeline.config import DATA_DIR
+from pipeline.config import DATA_DIR, dataclass_from_section, load_region
 
 from .. import create_app, importer
 from .. import export as export_mod
@@ -51,6 +51,7 @@ from ..platforms.simulated import make_simulated_token
 from .client import CrowdHTTPError, SimWorker
 from .describer import describe_route
 from .follower import SimFollower
+from .serving import local_server, server_processes
 from .wording import worker_seed
 
 log = logging.getLogger(__name__)
@@ -352,6 +353,34 @@ def simulated_records(routes: Sequence[Mapping], landmarks: Sequence[Mapping], g
 
 
 # -- the command line's runs ----------------------------------------------------------------
+@dataclass(frozen=True)
+class CrowdPassConfig:
+    """The region TOML's ``[crowd]`` section: how the simulated crowd pass (``--through-app``) samples its walks."""
+
+    #: The share of the routes whose descriptions are followed (a fixed sample: ``importer.in_follow_share``).
+    #: 1 follows every route (the demo); the paper measured its Human row on a sample.
+    follow_share: float = 1.0
+
+
+def crowd_config(region: str, data_dir: str | Path = DATA_DIR) -> CrowdPassConfig:
+    """Read the ``[crowd]`` section of ``<data_dir>/regions/<region>.toml`` (the defaults when there is none)."""
+    path = Path(data_dir) / "regions" / f"{region}.toml"
+    if not path.exists():
+        return CrowdPassConfig()
+    cfg = load_region(path)
+    where = f"{cfg._where()} [crowd]"
+    out = dataclass_from_section(CrowdPassConfig, cfg.section("crowd"), where=where)
+    check_follow_share(out.follow_share, where=f"{where} follow_share")
+    return out
+
+
+def check_follow_share(share: float, *, where: str) -> None:
+    """Raise ``ConfigError`` naming ``where`` unless ``share`` is more than 0 and at most 1."""
+    if not 0.0 < float(share) <= 1.0:
+        msg = f"{where} must be more than 0 and at most 1 (the share of routes followed), got {share!r}."
+        raise ConfigError(msg)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run what ``python -m annotation_ui.simulated`` asked for (``__main__.add_arguments``); return the exit code."""
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -360,8 +389,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else region.crowd_dir
     if args.through_app:
         try:
+            share = args.follow_share if args.follow_share is not None else crowd_config(args.region, root).follow_share
+            check_follow_share(share, where="--follow-share" if args.follow_share is not None else "[crowd]")
             return crowd_pass_through_app(args.region, out, n_workers=args.n_workers, seed=args.seed,
-                                          followers=args.followers, follows_per_route=args.follows_per_route or None)
+                                          followers=args.followers, follows_per_route=args.follows_per_route or None,
+                                          follow_share=share, processes=args.server_processes)
         except (ValueError, FileNotFoundError, CrowdHTTPError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -392,8 +424,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int, followers: int = 1,
-                           follows_per_route: int | None = 1) -> int:
+def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int, followers: int = 1,  # noqa: PLR0913  (keyword-only; one per flag of --through-app)
+                           follows_per_route: int | None = 1, follow_share: float = 1.0,
+                           processes: int | None = None) -> int:
     """Run the labelled simulated crowd through a real app on a local socket, then export; return the exit code.
 
     The app uses the region's own database (``data/<region>/crowd/annotations.db``
@@ -403,8 +436,11 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
     each taking about its share (a crowd spreads over its workers; the rest is
     mopped up after); then, with ``followers`` > 0, follow items are made from
     the stored descriptions (the first ``follows_per_route`` of each route; None:
-    all) and the simulated followers walk them (never a route they described; no
-    images fetched, to stay quick). ``descriptions.jsonl``, ``follows.jsonl`` and
+    all; of a fixed sample of about ``follow_share`` of the routes, the paper's
+    Human row being a sample) and the simulated followers walk them (never a
+    route they described; no images fetched, to stay quick). ``processes``
+    server processes serve the pass (:mod:`.serving`; None: one per core on
+    PostgreSQL, one on SQLite). ``descriptions.jsonl``, ``follows.jsonl`` and
     ``follows_summary.json`` are copied to ``out``: the ranking judgements of the
     demo come from ``simulate-rank``.
 
@@ -420,12 +456,8 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
     app = create_app({"SIMULATED_CROWD": True})
     _import_once(app, region)
     _lazy_commits(app)
-    server = make_server("127.0.0.1", 0, app, threaded=True)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    base = f"http://127.0.0.1:{server.server_port}"
     follow = {"stored": 0, "wrong_turns": 0, "errors": [], "not_qualified": {}}
-    try:
+    with local_server(app, processes=server_processes(app, processes)) as base:
         paths = RegionPaths.of(region, app.config["DATA_DIR"])
         graph, has_graph = paths.graph_dir, paths.nodes.exists()
         crowd = {"n_workers": n_workers, "seed": seed, "secret": app.config["SECRET_KEY"],
@@ -438,13 +470,10 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
             summary["stored"]["describe"] += rest["stored"]["describe"]
             summary["errors"] += rest["errors"]
         if followers > 0 and has_graph and summary["stored"]["describe"]:
-            _publish_follows(app, region, followers=followers, per_route=follows_per_route)
+            _publish_follows(app, region, followers=followers, per_route=follows_per_route, share=follow_share)
             follow = run_simulated_followers(base, n_workers=n_workers, seed=seed, graph_dir=graph,
                                              oracle=app_oracle(app), secret=app.config["SECRET_KEY"], in_turns=True,
                                              fetch_media=False)
-    finally:
-        server.shutdown()
-        thread.join(timeout=10)
     errors = summary["errors"] + follow["errors"]
     _print_problems(summary["not_qualified"], errors)
     stored = summary["stored"]["describe"]
@@ -528,12 +557,12 @@ def _import_once(app, region: str) -> None:
             import_and_publish(region, publish=True, workers=None)
 
 
-def _publish_follows(app, region: str, *, followers: int, per_route: int | None) -> None:
+def _publish_follows(app, region: str, *, followers: int, per_route: int | None, share: float) -> None:
     """Make follow items from the stored descriptions and publish them, ``followers`` walks each."""
     with app.app_context():
         s = app.extensions["t2n_db"]["sessionmaker"]()
         try:
-            make_follow_items(s, region, per_route=per_route)  # the importer logs its summary
+            make_follow_items(s, region, per_route=per_route, share=share)  # the importer logs its summary
             importer.publish(s, region=region, kind="follow", workers_per_item=followers,
                              reward_cents=reward_for("follow"))
             s.commit()

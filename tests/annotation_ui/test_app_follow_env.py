@@ -428,7 +428,10 @@ def test_simulated_followers_walk_the_environment_graph(env_app, town, tmp_path)
     assert all(m == pytest.approx(float(rg.graph.weights[rg.graph.edge_index(u, v)])) for u, v, m in steps if u != v)
 
 
-def test_the_walk_graph_is_read_again_when_the_environment_changes(env_app, town):
+def test_the_walk_graph_is_read_again_when_the_environment_changes(env_app, town, monkeypatch):
+    from annotation_ui import reloading
+
+    monkeypatch.setattr(reloading, "CHECK_EVERY_S", 0.0)  # look at the files' times on every call
     data = env_app.config["DATA_DIR"]
     env_dir = Path(data) / ENV / "panos" / "env"
     rg = region_graph(data, ENV)
