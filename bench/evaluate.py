@@ -23,6 +23,19 @@ failed some of them on rounding, ours counts them as within).
 Timings are medians over ``--repeats`` interleaved runs, after one warm-up
 call (numba's compile or cache load is reported separately). The table goes
 to stdout and ``bench/out/evaluate.json``.
+
+A real release, side by side with a baseline commit (the stage as
+``bench/paper_scale.py`` runs it: ``--split all``, the oracle, then the random
+walk with 20 repeats)::
+
+    .venv/bin/python bench/evaluate.py --release DIR [--baseline HEAD] [--walk-repeats 20] [--rounds 1]
+
+runs ``python -m navigation evaluate`` from this tree and from the baseline's
+packages (``git archive``), each after an untimed warm-up (numba's cache),
+and reports each run's wall time, CPU time and peak RSS, its output size, and
+how the two reports differ (the ``levels`` and ``sweeps`` floats, the
+per-episode rows of repeat 0, the printed table). Written to
+``bench/out/evaluate_release.json``.
 """
 
 from __future__ import annotations
@@ -158,14 +171,110 @@ def validate(g, golds, preds) -> float:
     return time.perf_counter() - t
 
 
+# --------------------------------------------------------------------------- a real release, side by side
+
+
+def _float_diffs(a, b, path: str, out: list) -> None:
+    """Collect (relative difference, path) of every float that differs; other values must be equal."""
+    if isinstance(a, dict):
+        for k in a:
+            _float_diffs(a[k], b.get(k) if isinstance(b, dict) else None, f"{path}.{k}", out)
+    elif isinstance(a, list):
+        for i, (x, y) in enumerate(zip(a, b if isinstance(b, list) else [])):
+            _float_diffs(x, y, f"{path}[{i}]", out)
+    elif isinstance(a, float) and isinstance(b, float):
+        if a != b:
+            out.append((abs(a - b) / max(abs(a), abs(b)), path))
+    elif a != b:
+        out.append((float("inf"), path))
+
+
+def compare_reports(old: dict, new: dict) -> dict:
+    """How two evaluation reports differ: levels, sweeps and the per-episode rows of repeat 0."""
+    out = {}
+    for key in ("levels", "sweeps"):
+        d: list = []
+        _float_diffs(old.get(key), new.get(key), key, d)
+        out[key] = {"differing_values": len(d), "max_rel_difference": max((x for x, _ in d), default=0.0),
+                    "largest": sorted(d, reverse=True)[:3]}
+    rows_old = [r for r in old["per_episode"] if r.get("repeat", 0) == 0]
+    rows_new = new["per_episode"]
+    d = []
+    _float_diffs(rows_old, rows_new, "per_episode", d)
+    out["per_episode_repeat0"] = {"rows_old": len(old["per_episode"]), "rows_old_repeat0": len(rows_old),
+                                  "rows_new": len(rows_new), "differing_values": len(d),
+                                  "non_float_differences": sum(1 for x, _ in d if x == float("inf")),
+                                  "max_rel_difference": max((x for x, _ in d if x != float("inf")), default=0.0)}
+    rest = {k for k in set(old) | set(new) if k not in ("levels", "sweeps", "per_episode", "definitions")}
+    out["other_keys_equal"] = all(old.get(k) == new.get(k) for k in rest)
+    return out
+
+
+def release_mode(args) -> int:
+    import shutil
+    import tempfile
+
+    from _baseline_tree import ROOT, baseline_tree, commit_of, run_measured
+
+    rel = args.release.resolve()
+    work = Path(tempfile.mkdtemp(prefix="evaluate-release-", dir=ROOT / "bench" / "out"))
+    trees = {"baseline": baseline_tree(args.baseline, work / "baseline"), "this tree": ROOT}
+    env_ = {**os.environ, "TQDM_DISABLE": "1"}
+    env_.pop("PYTHONPATH", None)
+    runs = {"oracle": ["--baseline", "oracle"], "random": ["--baseline", "random", "--repeats", str(args.walk_repeats)]}
+    for tree in trees.values():  # numba compiles (or loads its cache) once per tree, untimed
+        for extra in runs.values():
+            run_measured([sys.executable, "-m", "navigation", "evaluate", "--release", str(rel), "--split", "test",
+                          "--level", "4", *extra[:2]], cwd=tree, env=env_)
+    results: dict = {}
+    for r in range(args.rounds):
+        order = list(trees) if r % 2 == 0 else list(trees)[::-1]
+        for name, extra in runs.items():
+            for side in order:
+                out = work / f"{side.replace(' ', '-')}-{name}-{r}.json"
+                argv = [sys.executable, "-m", "navigation", "evaluate", "--release", str(rel), "--split", "all",
+                        *extra, "--out", str(out)]
+                m = run_measured(argv, cwd=trees[side], env=env_, log=out.with_suffix(".log"))
+                m["json_mb"] = round(out.stat().st_size / 1e6, 1) if out.exists() else None
+                results.setdefault(name, {}).setdefault(side, []).append(m)
+                print(f"{name:>6} {side:>9} round {r}: {m}", flush=True)
+    summary = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+               "load_average": [round(x, 1) for x in os.getloadavg()], "release": str(rel),
+               "baseline": f"{args.baseline} ({commit_of(args.baseline)})", "runs": results, "compare": {}}
+    for name in runs:
+        a, b = (work / f"{s}-{name}-0.json" for s in ("baseline", "this-tree"))
+        old, new = json.loads(a.read_text()), json.loads(b.read_text())
+        summary["compare"][name] = compare_reports(old, new)
+        tables = [p.with_suffix(".log").read_text().splitlines()[1:-1] for p in (a, b)]
+        summary["compare"][name]["printed_table_identical"] = tables[0] == tables[1]
+        med = {s: {k: statistics.median(x[k] for x in results[name][s]) for k in ("wall_s", "cpu_s", "peak_rss_mib")}
+               for s in trees}
+        summary["compare"][name]["ratio_this_over_baseline"] = {k: round(med["this tree"][k] / med["baseline"][k], 3)
+                                                                for k in med["baseline"]}
+    print(json.dumps(summary["compare"], indent=2, default=str))
+    dest = ROOT / "bench" / "out" / "evaluate_release.json"
+    dest.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--release", type=Path, default=None,
+                    help="score this release with this tree and --baseline side by side (see the module docstring)")
+    ap.add_argument("--baseline", default="HEAD", help="git revision of the baseline (with --release)")
+    ap.add_argument("--walk-repeats", type=int, default=20, help="random-walk repeats (with --release)")
+    ap.add_argument("--rounds", type=int, default=1, help="runs per side, order alternating (with --release)")
+    ap.add_argument("--keep", action="store_true", help="keep the baseline tree and the reports (with --release)")
     ap.add_argument("--episodes", type=int, default=10_000)
     ap.add_argument("--baseline-episodes", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--side", type=int, default=209)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    if args.release is not None:
+        return release_mode(args)
 
     t = time.perf_counter()
     import navigation._navkernels  # noqa: F401

@@ -28,7 +28,8 @@ one line that names the file. Ids of the split at a level not asked for are
 skipped. A record without a prediction is ``missing`` and, as leaderboards do,
 scores as a failure (SR and SPL 0, NE the start's distance to the goal);
 ``--only-submitted`` scores only the submitted episodes and says so. ``--out``
-holds every episode's metrics (``per_episode``).
+holds every episode's metrics (``per_episode``; for ``--repeats`` > 1, those
+of repeat 0, every repeat entering the means and ``sd_over_repeats``).
 
 Budget: a trajectory longer than the ground truth x (1 + ``extra``) metres
 is cut to its longest prefix within the budget (paper section 5: 30% extra).
@@ -58,7 +59,9 @@ Speed: everything runs on flat arrays. One Dijkstra per distinct goal (on the
 reversed graph, stopped once the episodes' nodes are settled) gives the graph
 distances, and one numba pass computes DTW and Levenshtein for *every prefix*
 of every trajectory at once, so the budget and threshold sweeps of the figure
-are array lookups, not re-scoring.
+are array lookups, not re-scoring. A release is scored in chunks of episodes
+whose sums are added up (:mod:`navigation._evalchunks`): memory is one chunk's,
+whatever the number of episodes and repeats.
 """
 
 from __future__ import annotations
@@ -68,29 +71,37 @@ import functools
 import importlib.util
 import json
 import logging
+import os
 import re
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from core.io import atomic_path, read_jsonl, write_json
+from core.io import atomic_path, read_jsonl
 
 from . import _navkernels as K
+from ._evalchunks import (
+    CHUNK_EPISODES,  # noqa: F401  (public here, with the metrics' names and the sweeps' x values)
+    METRICS,
+    SWEEP_EXTRA,
+    SWEEP_THRESHOLD_M,  # noqa: F401
+    Golds,
+    Tally,
+    check_options,
+    chunks,
+    episode_rows,
+    segment_cumsum,
+)
 from .env import STOP, GraphEnv, State, default_max_actions, random_walk_key, random_walks
 from .errors import ConfigError, InputFileError
 from .graph import Graph
-from .options import DEFAULT_EXTRA, DEFAULT_THRESHOLD_M, LEVEL_KEYS, SPLIT_CHOICES
+from .options import DEFAULT_EXTRA, DEFAULT_THRESHOLD_M, LEVEL_KEYS
 from .release import Release, load_release, panoid_nodes
 
 log = logging.getLogger(__name__)
 
-#: The figure's x axes: extra trajectory length (0-300%) and the destination threshold.
-SWEEP_EXTRA = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0)
-SWEEP_THRESHOLD_M = (10.0, 25.0, 50.0, 75.0, 100.0, 150.0, 200.0, 250.0, 300.0)
-#: Per-episode metrics, in the order the table prints them.
-METRICS = ("spl", "ne_m", "steps", "success", "tc", "spd_m", "sed", "ndtw", "sdtw", "ne_graph_m", "path_length_m",
-           "shortest_m", "truncated")
 RATES = ("spl", "success", "tc", "sed", "ndtw", "sdtw", "truncated")
 #: The paper's "Random" rows: Table 5 (SPL by landmarks) and Table 3 (4 landmarks: SPL, NE, total steps).
 PAPER_RANDOM = {"1": {"spl": 0.3105}, "2": {"spl": 0.1695}, "3": {"spl": 0.0904},
@@ -104,15 +115,25 @@ _EPS = 1e-9
 def _flatten(seqs, what: str) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(ptr, nodes)`` of node sequences with consecutive repeats (stays) dropped."""
     lens = np.fromiter((len(s) for s in seqs), dtype=np.int64, count=len(seqs))
+    flat = np.concatenate([np.asarray(s, dtype=np.int64).reshape(-1) for s in seqs]) if seqs else np.zeros(0, np.int64)
+    return _drop_stays(np.concatenate([[0], np.cumsum(lens)]).astype(np.int64), flat, what)
+
+
+def _drop_stays(ptr: np.ndarray, flat: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(ptr, nodes)`` of flat node sequences (``flat[ptr[e]:ptr[e + 1]]``) with consecutive repeats dropped."""
+    lens = np.diff(ptr)
     if (lens == 0).any():
         msg = f"Every {what} needs at least one node; {int((lens == 0).sum()):,} are empty."
         raise ValueError(msg)
-    flat = np.concatenate([np.asarray(s, dtype=np.int64).reshape(-1) for s in seqs]) if seqs else np.zeros(0, np.int64)
-    starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    if lens.size == 0:
+        return np.zeros(1, np.int64), np.zeros(0, np.int64)
+    starts = ptr[:-1]
     keep = np.ones(flat.size, dtype=bool)
     keep[1:] = flat[1:] != flat[:-1]
     keep[starts] = True
-    counts = np.add.reduceat(keep.astype(np.int64), starts) if seqs else np.zeros(0, np.int64)
+    if keep.all():
+        return np.asarray(ptr, dtype=np.int64), np.asarray(flat, dtype=np.int64)
+    counts = np.add.reduceat(keep.astype(np.int64), starts)
     return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), flat[keep]
 
 
@@ -136,9 +157,8 @@ def _step_lengths(graph: Graph, ptr: np.ndarray, nodes: np.ndarray, what: str) -
 
 
 def _cumsum_within(ptr: np.ndarray, x: np.ndarray) -> np.ndarray:
-    c = np.cumsum(x)
-    base = np.concatenate([[0.0], c])[ptr[:-1]]
-    return c - np.repeat(base, np.diff(ptr))
+    """Running sums restarted at each sequence: a sequence's lengths do not depend on the others scored with it."""
+    return segment_cumsum(np.asarray(ptr, dtype=np.int64), np.asarray(x, dtype=np.float64))
 
 
 class Scores:
@@ -156,14 +176,30 @@ class Scores:
         if len(golds) != len(preds):
             msg = f"golds and preds must pair up, got {len(golds):,} and {len(preds):,}."
             raise ValueError(msg)
-        self.missing = np.zeros(len(golds), dtype=bool) if missing is None else np.asarray(missing, dtype=bool)
-        if self.missing.shape != (len(golds),):
-            msg = f"missing must flag each of the {len(golds):,} episodes, got shape {self.missing.shape}."
+        self._score(graph, _flatten(golds, "ground-truth route"), _flatten(preds, "trajectory"), missing)
+
+    @classmethod
+    def from_flat(cls, graph: Graph, golds: tuple[np.ndarray, np.ndarray], preds: tuple[np.ndarray, np.ndarray],
+                  missing=None) -> Scores:
+        """Score episodes given as flat arrays: ``golds`` and ``preds`` are ``(ptr, nodes)``, episode ``e`` at
+        ``nodes[ptr[e]:ptr[e + 1]]`` (no lists of Python ints are made)."""
+        if len(golds[0]) != len(preds[0]):
+            msg = f"golds and preds must pair up, got {len(golds[0]) - 1:,} and {len(preds[0]) - 1:,}."
+            raise ValueError(msg)
+        self = cls.__new__(cls)
+        self._score(graph, _drop_stays(*golds, "ground-truth route"), _drop_stays(*preds, "trajectory"), missing)
+        return self
+
+    def _score(self, graph: Graph, golds: tuple[np.ndarray, np.ndarray], preds: tuple[np.ndarray, np.ndarray],
+               missing) -> None:
+        self.gptr, self.gold = golds
+        self.pptr, self.pred = preds
+        E = len(self.gptr) - 1
+        self.missing = np.zeros(E, dtype=bool) if missing is None else np.asarray(missing, dtype=bool)
+        if self.missing.shape != (E,):
+            msg = f"missing must flag each of the {E:,} episodes, got shape {self.missing.shape}."
             raise ValueError(msg)
         self.graph = graph
-        self.gptr, self.gold = _flatten(golds, "ground-truth route")
-        self.pptr, self.pred = _flatten(preds, "trajectory")
-        E = len(golds)
         self.n = E
         g_first, p_first = self.gold[self.gptr[:-1]], self.pred[self.pptr[:-1]]
         if (g_first != p_first).any():
@@ -473,47 +509,57 @@ def random_predictions(graph: Graph, records, *, seed: int = 0, extra: float = D
     return [{"instr_id": r.id, "trajectory": w} for r, w in zip(records, walks)]
 
 
+def _gold_lengths(graph: Graph, ptr: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """The length in metres of each flat node path, as :func:`route_lengths` gives it."""
+    if ptr.size < 2:
+        return np.zeros(0)
+    ptr, nodes = _drop_stays(ptr, nodes, "route")
+    return _cumsum_within(ptr, _step_lengths(graph, ptr, nodes, "route"))[ptr[1:] - 1]
+
+
+class _Walk(NamedTuple):
+    """The random walk's settings: its seed, budget (``extra``) and action modes."""
+
+    seed: int
+    extra: float
+    mode: str
+    no_road: str
+
+
+def _random_chunk(graph: Graph, golds: Golds, a: int, b: int, walk: _Walk, repeat: int) -> Scores:
+    """Walk and score episodes ``a..b-1`` of ``golds``: :func:`random_predictions`, on flat arrays."""
+    seed, extra, mode, no_road = walk
+    gold = golds.flat(a, b)
+    gold_m = _gold_lengths(graph, *gold)
+    moves = np.maximum(np.diff(gold[0]) - 1, 1)
+    budget = gold_m * (1.0 + extra) * (1.0 + _EPS) + _EPS
+    keys = np.fromiter((random_walk_key(seed, x, repeat) for x in golds.ids[a:b]), dtype=np.uint64, count=b - a)
+    episodes = (gold[1][gold[0][:-1]], golds.heading[a:b] % 360.0, budget, keys,
+                default_max_actions(budget, np.maximum(gold_m, 1.0) / moves))
+    walks = K.random_walks((graph.indptr, graph.indices, graph.weights, graph.bearings), episodes, mode == "relative",
+                           no_road == "stay")
+    return Scores.from_flat(graph, gold, walks)
+
+
+def _oracle_chunk(graph: Graph, golds: Golds, a: int, b: int) -> Scores:
+    """Plan and score episodes ``a..b-1`` of ``golds``: :func:`oracle_predictions`."""
+    gptr, gnodes = golds.flat(a, b)
+    paths = [graph.shortest_path(int(gnodes[i]), int(gnodes[j - 1])) for i, j in zip(gptr[:-1], gptr[1:])]
+    return Scores(graph, [gnodes[i:j] for i, j in zip(gptr[:-1], gptr[1:])], paths)
+
+
 # --------------------------------------------------------------------------- reports
-
-
-def _level_masks(levels: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
-    out = {}
-    for key in wanted:
-        out[key] = np.ones(levels.size, dtype=bool) if key == "all" else levels == int(key)
-    return out
 
 
 def build_report(scores: Scores, levels: np.ndarray, repeats: np.ndarray, *, wanted: tuple[str, ...],
                  gold_counts: dict[str, int], extra: float, threshold_m: float, sweeps: bool = True) -> dict:
-    """Average the metrics per level (and their spread over repeats), plus the figure's sweeps."""
-    per = scores.at(extra=extra, threshold_m=threshold_m)
-    masks = _level_masks(levels, wanted)
-    n_rep = int(repeats.max()) + 1 if repeats.size else 1
-    out: dict = {"levels": {}}
-    for key, m in masks.items():
-        row = mean_metrics(per, m)
-        row["episodes"] = int(m.sum()) // n_rep
-        # Submitted = scored minus the missing ones scored as failures; missing = the level's records not submitted.
-        row["submitted"] = row["episodes"] - int((m & scores.missing).sum()) // n_rep
-        row["missing"] = max(gold_counts.get(key, 0) - row["submitted"], 0)
-        if n_rep > 1 and m.any():
-            row["repeats"] = n_rep
-            row["sd_over_repeats"] = {k: float(np.std([np.mean(per[k][m & (repeats == j)]) for j in range(n_rep)]))
-                                      for k in ("spl", "ne_m", "steps", "success")}
-        out["levels"][key] = row
-    if sweeps:
-        sw = {"extra": list(SWEEP_EXTRA), "threshold_m": list(SWEEP_THRESHOLD_M), "fixed_extra": extra,
-              "fixed_threshold_m": threshold_m, "by_extra": {}, "by_threshold": {}}
-        at_extra = [scores.at(extra=x, threshold_m=threshold_m) for x in SWEEP_EXTRA]
-        at_thr = [scores.at(extra=extra, threshold_m=t) for t in SWEEP_THRESHOLD_M]
-        for key, m in masks.items():
-            if not m.any():
-                continue
-            for name, runs in (("by_extra", at_extra), ("by_threshold", at_thr)):
-                rows = [mean_metrics(p, m) for p in runs]
-                sw[name][key] = {k: [r[k] for r in rows] for k in ("spl", "ne_m", "steps", "steps_success", "success")}
-        out["sweeps"] = sw
-    return out
+    """Average the metrics per level (and their spread over repeats), plus the figure's sweeps.
+
+    One batch of episodes; :func:`evaluate_release` feeds the same sums chunk by chunk (:class:`Tally`).
+    """
+    tally = Tally(wanted, extra=extra, threshold_m=threshold_m, sweeps=sweeps)
+    tally.add(scores, levels, repeats)
+    return tally.report(gold_counts)
 
 
 def format_table(report: dict, *, paper: bool = False) -> str:
@@ -589,6 +635,39 @@ def plot_sweeps(sweeps: dict, path: str | Path, *, title: str = "") -> Path:
     return path
 
 
+def _score_baseline(tally: Tally, graph: Graph, golds: Golds, baseline: str, repeats: int, walk: _Walk) -> list[dict]:
+    """Score a baseline chunk by chunk into ``tally``; return the per-episode rows of its first repeat."""
+    if baseline == "random":
+        GraphEnv(graph, mode=walk.mode, no_road=walk.no_road)  # checks the modes before any walk
+    rows: list[dict] = []
+    for j in range(repeats):
+        for a, b in chunks(len(golds)):
+            if baseline == "oracle":
+                scores = _oracle_chunk(graph, golds, a, b)
+            else:
+                scores = _random_chunk(graph, golds, a, b, walk, j)
+            per = tally.add(scores, golds.level[a:b], np.full(b - a, j, dtype=np.int64))
+            if j == 0:
+                rows += episode_rows(per, golds.ids[a:b], golds.level[a:b], scores.missing,
+                                     repeat=0 if repeats > 1 else None)
+            del scores, per  # before the next chunk is made: one chunk in memory at a time
+    return rows
+
+
+def _score_pairs(tally: Tally, graph: Graph, pairs: list, n_missing: int) -> list[dict]:
+    """Score (record, trajectory) pairs chunk by chunk into ``tally`` (the last ``n_missing`` are missing)."""
+    rows: list[dict] = []
+    for a, b in chunks(len(pairs)):
+        part = pairs[a:b]
+        missing = np.arange(a, b) >= len(pairs) - n_missing
+        scores = Scores(graph, [r.nodes for r, _ in part], [t for _, t in part], missing=missing)
+        levels = np.array([r.level for r, _ in part], dtype=np.int64)
+        per = tally.add(scores, levels, np.zeros(b - a, dtype=np.int64))
+        rows += episode_rows(per, [r.id for r, _ in part], levels, missing)
+        del scores, per
+    return rows
+
+
 def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = LEVEL_KEYS,  # noqa: PLR0913  (one keyword-only option per flag of `python -m navigation evaluate`; callers pass them by name)
                      predictions: str | Path | None = None, baseline: str | None = None, seed: int = 0,
                      repeats: int = 1, extra: float = DEFAULT_EXTRA, threshold_m: float = DEFAULT_THRESHOLD_M,
@@ -598,49 +677,34 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
 
     Records of the split (at the levels asked for) without a prediction are
     scored as failures (see :class:`Scores`), unless ``only_submitted``.
-    ``report["per_episode"]`` lists every scored episode.
+    ``report["per_episode"]`` lists every scored episode (of the first repeat
+    only, for the random baseline's ``repeats``: the other repeats enter the
+    means and ``sd_over_repeats``). Episodes are scored in chunks of
+    :data:`CHUNK_EPISODES`, so memory does not grow with ``repeats``.
     """
-    bad = [k for k in levels if k not in LEVEL_KEYS]
-    if bad or not levels or split not in SPLIT_CHOICES:
-        msg = (f"levels must be some of {LEVEL_KEYS} and split one of {SPLIT_CHOICES}, "
-               f"got {tuple(levels)!r} and {split!r}.")
-        raise ConfigError(msg)
+    check_options(levels, split, predictions, baseline, repeats)
     rel = release if isinstance(release, Release) else load_release(release)
     graph = graph if graph is not None else Graph.read(rel.root)
     splits = ("train", "val", "test") if split == "all" else (split,)
     want_levels = tuple(k for k in levels if k != "all") or ("1", "2", "3", "4")
-    by_level = {k: [r for s in splits for r in rel.records(s, int(k))] for k in ("1", "2", "3", "4")}
-    records = {r.id: r for k in want_levels for r in by_level[k]}
-    others = frozenset(r.id for k, rs in by_level.items() if k not in want_levels for r in rs)
-    gold_counts = {k: len(by_level[k]) for k in want_levels}
-    gold_counts["all"] = len(records)
-    if (predictions is None) == (baseline is None):
-        msg = "Give either predictions or a baseline ('random' or 'oracle'), not both or neither."
-        raise ConfigError(msg)
-    if repeats < 1 or (repeats > 1 and baseline != "random"):
-        msg = f"repeats must be 1, or more for the random baseline only; got {repeats!r}."
-        raise ConfigError(msg)
-    pairs, rep, skipped, absent = [], [], 0, []
+    golds = Golds.read(rel.root, splits, tuple(int(k) for k in want_levels))
+    gold_counts = {k: golds.counts().get(k, 0) for k in want_levels}
+    gold_counts["all"] = len(golds)
+    tally = Tally(tuple(levels), extra=extra, threshold_m=threshold_m, sweeps=sweeps)
+    skipped, absent = 0, []
     if baseline is not None:
-        recs = list(records.values())
-        for j in range(repeats):
-            if baseline == "oracle":
-                entries = oracle_predictions(graph, recs)
-            elif baseline == "random":
-                # Walk with the largest budget the figure needs: a walk stopped at a smaller budget is a prefix of it.
-                entries = random_predictions(graph, recs, seed=seed, extra=max(extra, max(SWEEP_EXTRA)), repeat=j,
-                                             mode=mode, no_road=no_road)
-            else:
-                msg = f"baseline must be 'random' or 'oracle', got {baseline!r}."
-                raise ConfigError(msg)
-            pairs += [(records[e["instr_id"]], e["trajectory"]) for e in entries]
-            rep += [j] * len(entries)
+        # Walk with the largest budget the figure needs: a walk stopped at a smaller budget is a prefix of it.
+        walk = _Walk(seed, max(extra, max(SWEEP_EXTRA)), mode, no_road)
+        rows = _score_baseline(tally, graph, golds, baseline, repeats, walk)
         source = f"baseline {baseline}" + (f" (seed {seed}" + (f", {repeats} repeats)" if repeats > 1 else ")")
                                             if baseline == "random" else "")
     else:
+        records = golds.records()
+        others = Golds.read_ids(rel.root, splits, tuple(int(k) for k in ("1", "2", "3", "4") if k not in want_levels))
         entries, unit = read_predictions(predictions)
         pairs, skipped = validate_predictions(entries, records, graph, source=repr(str(predictions)), unit=unit,
                                               skip=others, mode=mode, no_road=no_road, panoids=panoid_nodes(rel.root))
+        del entries
         given = {r.id for r, _ in pairs}
         absent = [r for r in records.values() if r.id not in given]
         if only_submitted and not pairs:
@@ -649,58 +713,52 @@ def evaluate_release(release, *, split: str = "test", levels: tuple[str, ...] = 
             raise InputFileError(msg)
         if not only_submitted:  # a missing episode stays at its start and scores as a failure
             pairs += [(r, [int(r.nodes[0])]) for r in absent]
-        rep = [0] * len(pairs)
+        rows = _score_pairs(tally, graph, pairs, 0 if only_submitted else len(absent))
         source = str(predictions)
-    missing = np.zeros(len(pairs), dtype=bool)
-    if absent and not only_submitted:
-        missing[len(pairs) - len(absent):] = True
-    scores = Scores(graph, [[int(x) for x in r.nodes] for r, _ in pairs], [t for _, t in pairs], missing=missing)
-    report = build_report(scores, np.array([r.level for r, _ in pairs], dtype=np.int64), np.array(rep, dtype=np.int64),
-                          wanted=tuple(levels), gold_counts=gold_counts, extra=extra, threshold_m=threshold_m,
-                          sweeps=sweeps)
-    report["per_episode"] = per_episode(scores, pairs, rep, extra=extra, threshold_m=threshold_m,
-                                        with_repeat=repeats > 1)
+    report = tally.report(gold_counts)
+    report["per_episode"] = rows
     report["missing"] = {"count": len(absent), "scored_as": None if only_submitted else "failure",
                          "rule": ("left out (--only-submitted)" if only_submitted else
                                   "scored as failures: SR, SPL, TC, SED, nDTW, SDTW 0; NE, SPD = the start's distance "
                                   "to the goal; 0 steps")}
+    definitions = {"ne_m": "straight-line (great-circle) metres; ne_graph_m and spd_m along the graph",
+                   "budget": "trajectories are cut to their longest prefix within gold length x (1 + extra)",
+                   "rates": "fractions (spl, success, tc, sed, ndtw, sdtw, truncated)",
+                   "steps": "moves made, all episodes; steps_success over successful episodes"}
+    if repeats > 1:
+        definitions["per_episode"] = (f"the episodes of repeat 0 of {repeats}; every repeat enters the means and "
+                                      "sd_over_repeats")
     report = {"release": str(rel.root), "split": split, "predictions": source, "skipped_other_levels": skipped,
               "settings": {"extra": extra, "threshold_m": threshold_m, "mode": mode, "no_road": no_road,
                            "seed": seed if baseline == "random" else None, "repeats": repeats},
-              "definitions": {"ne_m": "straight-line (great-circle) metres; ne_graph_m and spd_m along the graph",
-                              "budget": "trajectories are cut to their longest prefix within gold length x (1 + extra)",
-                              "rates": "fractions (spl, success, tc, sed, ndtw, sdtw, truncated)",
-                              "steps": "moves made, all episodes; steps_success over successful episodes"},
-              **report}
+              "definitions": definitions, **report}
     if baseline == "random":
         report["paper_random"] = PAPER_RANDOM
     return report
-
-
-def _json_number(x) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
 
 
 def per_episode(scores: Scores, pairs, repeats, *, extra: float | None, threshold_m: float,
                 with_repeat: bool = False) -> list[dict]:
     """Return one row per scored episode: ``id``, ``level``, ``submitted``, ``success`` and its ``metrics``."""
     per = scores.at(extra=extra, threshold_m=threshold_m)
-    cols = {k: per[k].tolist() for k in METRICS}
-    out = []
-    for e, ((r, _), j) in enumerate(zip(pairs, repeats)):
-        m = {k: _json_number(cols[k][e]) for k in METRICS}
-        m["steps"] = int(m["steps"])
-        m["truncated"] = bool(m["truncated"])
-        row = {"id": r.id, "level": int(r.level), "submitted": not bool(scores.missing[e]),
-               "success": bool(cols["success"][e] > 0), "metrics": m}
-        if with_repeat:
+    rows = episode_rows(per, [r.id for r, _ in pairs], np.array([r.level for r, _ in pairs], dtype=np.int64),
+                        scores.missing)
+    if with_repeat:
+        for row, j in zip(rows, repeats):
             row["repeat"] = int(j)
-        out.append(row)
-    return out
+    return rows
 
 
 # --------------------------------------------------------------------------- the stage
+
+
+def write_report(path: str | Path, report: dict) -> None:
+    """Write the report as :func:`core.io.write_json` does (the same bytes), streamed: no copy as one string."""
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(report, fh, indent=2, sort_keys=True, ensure_ascii=False)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -722,7 +780,7 @@ def run(args: argparse.Namespace) -> int:
           f"threshold {args.threshold:g} m, {args.mode} actions")
     print(format_table(report, paper=args.baseline == "random"))
     if args.out:
-        write_json(args.out, report)
+        write_report(args.out, report)
     figure = None
     if (args.plots or args.out) and importlib.util.find_spec("matplotlib") is None:
         log.info("No figure: matplotlib is not installed (pip install 'talk2nav-toolkit[viz]').")

@@ -40,9 +40,7 @@ def _route_on(env: EnvGraph, graph: Graph, route: dict) -> tuple[dict | None, np
         return None, pos, f"it crosses an imagery gap longer than the environment joins (after node {at})"
     headings = np.round(graph.bearings[k], 3).tolist()
     headings.append(headings[-1])
-    out = dict(route, nodes=nodes, headings_deg=headings, length_m=round(float(graph.weights[k].sum()), 3))
-    out["graph_nodes"] = [int(x) for x in route["nodes"]]
-    return out, pos, ""
+    return dict(route, nodes=nodes, headings_deg=headings, length_m=round(float(graph.weights[k].sum()), 3)), pos, ""
 
 
 def _kept_positions(pos: np.ndarray) -> np.ndarray:
@@ -54,7 +52,12 @@ def _kept_positions(pos: np.ndarray) -> np.ndarray:
 
 
 def _landmarks_on(lm: dict, pos: np.ndarray) -> dict:
-    """Landmark positions and sub-routes mapped onto the environment route."""
+    """Landmark positions and sub-routes mapped onto the environment route (what the records use, nothing else).
+
+    The rest of a ``landmarks.jsonl`` row (candidates, objective terms, city
+    nodes) is dropped: it is most of the row's size, and the export holds every
+    route's row until the end.
+    """
     last = int(pos[-1])
 
     def at(p: int) -> int:
@@ -64,7 +67,7 @@ def _landmarks_on(lm: dict, pos: np.ndarray) -> dict:
     for s in lm["sub_routes"]:
         a, b = at(s[0]), at(s[-1])
         subs.append(list(range(a, b + 1)))
-    return dict(lm, landmarks=[at(p) for p in lm["landmarks"]], sub_routes=subs)
+    return {"route_id": lm.get("route_id"), "landmarks": [at(p) for p in lm["landmarks"]], "sub_routes": subs}
 
 
 def on_environment(inputs, env: EnvGraph):

@@ -187,9 +187,9 @@ def assign_splits(sel: Selection, inputs: Inputs, cfg) -> None:
         us = splits.unseen_split([inputs.routes[r] for r in route_ids], xy, seed=cfg.seed, by=cfg.unseen_by,
                                  k=cfg.unseen_k, cell_m=cfg.unseen_cell_m, fractions=cfg.fractions)
         sel.assign = us.assign
+        per_route = Counter(d["route_id"] for d in sel.chosen)  # one pass, not one per excluded route
         for rid in us.excluded:
-            n_desc = sum(1 for d in sel.chosen if d["route_id"] == rid)
-            sel.left_out["unseen split: route shares nodes with a held-out area's route"] += n_desc
+            sel.left_out["unseen split: route shares nodes with a held-out area's route"] += per_route[rid]
         sel.chosen = [d for d in sel.chosen if d["route_id"] in sel.assign]
         sel.info = {"mode": "unseen", "by": us.by, "areas": us.n_areas, "held_out": us.held_out, "seed": cfg.seed,
                     "excluded_routes": len(us.excluded), "notes": us.notes}

@@ -10,7 +10,8 @@ ships: its ids, coordinates and dates go to ``panos/google_panos.csv`` beside
 
 from __future__ import annotations
 
-import shutil
+import hashlib
+import os
 from collections import Counter
 from dataclasses import dataclass
 from importlib import resources
@@ -40,40 +41,67 @@ class _Copied:
     missing: int = 0
 
 
-def _copy_images(out: Path, panos_dir: Path, sub: pd.DataFrame, *, copy_images: bool) -> _Copied:
-    """Copy the images of each redistributable panorama; a panorama with a file missing is not included."""
+def _copy_file(src: str, dst: str, made: set[str]) -> str:
+    """Copy ``src`` to ``dst`` (its folder made once per export); return the SHA-256 of the bytes copied.
+
+    One read and one write per file, hashed on the way: the checksums step then
+    need not read the images again (a release is mostly images).
+    """
+    with open(src, "rb") as fh:
+        data = fh.read()
+    folder = os.path.dirname(dst)
+    if folder not in made:
+        os.makedirs(folder, exist_ok=True)
+        made.add(folder)
+    with open(dst, "wb") as fh:
+        fh.write(data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def _copy_images(out: Path, panos_dir: Path, sub: pd.DataFrame, *, copy_images: bool,
+                 digests: dict[str, str] | None = None) -> _Copied:
+    """Copy the images of each redistributable panorama; a panorama with a file missing is not included.
+
+    The SHA-256 of each copied file goes into ``digests`` (release-relative path -> hex).
+    """
     allowed = sub["provider"].map(lambda p: REDISTRIBUTABLE.get(str(p), False)).to_numpy(dtype=bool)
     cols = [c for c in IMAGE_COLUMNS if c == "path" or c in sub.columns]
     done = _Copied(included=np.zeros(len(sub), dtype=bool), rel_paths={c: [None] * len(sub) for c in cols})
-    copied: set[str] = set()  # a node's panorama is named by each of its heading rows: copied once
-    for i, row in enumerate(sub.itertuples(index=False)):
-        if not (allowed[i] and copy_images):
-            continue
+    if not copy_images or not allowed.any():
+        return done
+    copied: dict[str, str] = {}  # a node's panorama is named by each of its heading rows: copied once
+    made: set[str] = set()
+    src_dir, out_dir = os.fspath(panos_dir), os.fspath(out)
+    values = [sub[c].tolist() for c in cols]
+    for i in np.flatnonzero(allowed).tolist():
         ok = True
-        for c in cols:
-            src = getattr(row, c)
+        for c, col in zip(cols, values):
+            src = col[i]
             if not isinstance(src, str) or not src:
-                continue
-            s = panos_dir / src
-            if not s.exists():
-                ok = False
-                done.missing += 1
                 continue
             rel = f"panos/{src}"
             if rel not in copied:
-                d = out / rel
-                d.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(s, d)
-                copied.add(rel)
+                try:
+                    copied[rel] = _copy_file(os.path.join(src_dir, src), os.path.join(out_dir, rel), made)
+                except FileNotFoundError:
+                    ok = False
+                    done.missing += 1
+                    continue
             done.rel_paths[c][i] = rel
         done.included[i] = ok
+    if digests is not None:
+        digests.update(copied)
     return done
 
 
-def write_panoramas(out: Path, panos_dir: Path, panos, used: set[str], *, copy_images: bool) -> dict:
-    """Write panos/index.parquet; copy images whose provider allows it; a fetch script for Google."""
+def write_panoramas(out: Path, panos_dir: Path, panos, used: set[str], *, copy_images: bool,
+                    digests: dict[str, str] | None = None) -> dict:
+    """Write panos/index.parquet; copy images whose provider allows it; a fetch script for Google.
+
+    ``digests`` (release-relative path -> SHA-256) receives the hash of every image copied.
+    """
     sub = panos[panos["pano_id"].isin(used)].sort_values("pano_id").reset_index(drop=True)
-    copied = _copy_images(out, panos_dir, sub, copy_images=copy_images)
+    copied = _copy_images(out, panos_dir, sub, copy_images=copy_images, digests=digests)
     table = sub.drop(columns=[c for c in [*copied.rel_paths, "sha256"] if c in sub.columns]).copy()
     for c, vals in copied.rel_paths.items():
         table[c] = vals

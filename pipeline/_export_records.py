@@ -192,42 +192,66 @@ def _route_memory(job: MemoryJob) -> list[tuple[dict, list[tuple[str, bytes]]]]:
     return out
 
 
+def render_memory_chunk(jobs: list[MemoryJob]) -> list[list[tuple[dict, list[tuple[str, bytes]]]]]:
+    """Render the memory images of a chunk of routes: per route, what :func:`_route_memory` returns.
+
+    A pure function of its jobs that returns encoded PNG bytes and writes
+    nothing, so a chunk can be rendered anywhere (a pool worker here; another
+    executor later) and written in route order by the caller.
+    """
+    return [_route_memory(j) for j in jobs]
+
+
 def _default_workers() -> int:
     """The CPUs this process may use, at most 4."""
     avail = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(4, avail))
 
 
+#: Routes per memory-image chunk: what one worker renders and returns at a time.
+MEMORY_CHUNK_ROUTES = 64
+
+
 def write_memory_images(records: list[dict], out: Path, *, steps: bool, workers: int | None = None,
                         digests: dict[str, str] | None = None, pool_min_routes: int = 200) -> int:
     """Render each route's memory image at every sub-route end (and per step); fill ``record["memory"]``.
 
-    Routes are rendered on a pool of ``workers`` processes (default: the CPUs
-    this process may use, at most 4; 1 = in this process). Results come back in
-    route order, so the output does not depend on the pool. The SHA-256 of each
-    written file goes into ``digests`` (relative path -> hex) for the checksums.
+    Routes are rendered in chunks of :data:`MEMORY_CHUNK_ROUTES`
+    (:func:`render_memory_chunk`) on a pool of ``workers`` processes (default:
+    the CPUs this process may use, at most 4; 1 = in this process). Chunks come
+    back in route order and are written as they arrive, so the output does not
+    depend on the pool and only a few chunks' images are held at once. The
+    SHA-256 of each written file goes into ``digests`` (relative path -> hex)
+    for the checksums.
     """
     first: dict[str, dict] = {}
     for rec in records:
         first.setdefault(rec["route_id"], rec)
     jobs = [(rid, r["coordinates"], r["sub_routes"], steps) for rid, r in first.items()]
+    batches = [jobs[a : a + MEMORY_CHUNK_ROUTES] for a in range(0, len(jobs), MEMORY_CHUNK_ROUTES)]
     workers = _default_workers() if workers is None else workers
+    cache: dict[str, list[dict]] = {}
+    n = 0
+
+    def write(batch: list[MemoryJob], results) -> None:
+        nonlocal n
+        for (rid, *_), res in zip(batch, results):
+            cache[rid] = [e for e, _ in res]
+            for _, files in res:
+                for rel, data in files:
+                    put(out / rel, data)
+                    if digests is not None:
+                        digests[rel] = hashlib.sha256(data).hexdigest()
+                    n += 1
+
     if workers > 1 and len(jobs) >= pool_min_routes:  # below that, starting a pool costs more than it saves
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
         with ctx.Pool(workers) as pool:
-            results = pool.map(_route_memory, jobs, chunksize=64)
+            for batch, results in zip(batches, pool.imap(render_memory_chunk, batches)):
+                write(batch, results)
     else:
-        results = [_route_memory(j) for j in jobs]
-    cache: dict[str, list[dict]] = {}
-    n = 0
-    for (rid, *_), res in zip(jobs, results):
-        cache[rid] = [e for e, _ in res]
-        for _, files in res:
-            for rel, data in files:
-                put(out / rel, data)
-                if digests is not None:
-                    digests[rel] = hashlib.sha256(data).hexdigest()
-                n += 1
+        for batch in batches:
+            write(batch, render_memory_chunk(batch))
     for rec in records:
         rec["memory"] = cache[rec["route_id"]]
     return n

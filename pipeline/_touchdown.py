@@ -104,8 +104,13 @@ def distinct_headings(u: np.ndarray, bearing: np.ndarray) -> np.ndarray:
         return h
     out = h.copy()
     degrees = np.arange(360)
-    for node in np.unique(u[clash]).tolist():
-        idx = np.flatnonzero(u == node)
+    # Each clashing node's links in link order, found by binary search (not one pass over all links per node).
+    by_node = np.argsort(u, kind="stable")
+    sorted_u = u[by_node]
+    nodes = np.unique(u[clash])
+    lo, hi = np.searchsorted(sorted_u, nodes, side="left"), np.searchsorted(sorted_u, nodes, side="right")
+    for node, a, b in zip(nodes.tolist(), lo.tolist(), hi.tolist()):
+        idx = by_node[a:b]
         if idx.size > 360:
             msg = f"Node {node} has {idx.size} links; Touchdown's integer headings allow at most 360."
             raise ValueError(msg)

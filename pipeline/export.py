@@ -280,7 +280,7 @@ def write_panorama_files(ctx: ExportContext) -> dict:
     """Write ``panos/``: the index, the images the providers allow, attribution or the Google fetch script."""
     used = set(ctx.inputs.panos["pano_id"].astype(str))  # the whole environment: every node's panorama and views
     ctx.panos = write_panoramas(ctx.tmp, ctx.region_dir / "panos", ctx.inputs.panos, used,
-                                copy_images=ctx.copy_images)
+                                copy_images=ctx.copy_images, digests=ctx.digests)
     if ctx.panos["missing_files"]:
         log.warning("%s panorama files named in panos/index.parquet do not exist; those panoramas are not included.",
                     f"{ctx.panos['missing_files']:,}")
@@ -372,11 +372,27 @@ def write_manifest(ctx: ExportContext) -> dict:
     return {}
 
 
+def release_files(root: Path) -> list[str]:
+    """Every file under ``root`` as a relative POSIX path, in the order of their ``Path`` objects (by component)."""
+    top = os.fspath(root)
+    rels = []
+    for dirpath, _, files in os.walk(top, followlinks=True):  # as Path.rglob and is_file, which follow links
+        base = os.path.relpath(dirpath, top).replace(os.sep, "/")
+        for f in files:
+            if os.path.isfile(os.path.join(dirpath, f)):
+                rels.append(f if base == "." else f"{base}/{f}")
+    rels.sort(key=lambda r: r.split("/"))
+    return rels
+
+
 def write_checksums(ctx: ExportContext) -> dict:
-    """Write checksums.sha256: the SHA-256 of every file but itself, by relative path."""
+    """Write checksums.sha256: the SHA-256 of every file but itself, by relative path.
+
+    Files whose bytes a step already hashed (the memory images and the panorama
+    images, ``ctx.digests``) are not read again.
+    """
     tmp = ctx.tmp
-    files = sorted(p for p in tmp.rglob("*") if p.is_file() and p.relative_to(tmp).as_posix() != "checksums.sha256")
-    rels = [p.relative_to(tmp).as_posix() for p in files]
+    rels = [r for r in release_files(tmp) if r != "checksums.sha256"]
     _io.write_text(tmp / "checksums.sha256",
                    "".join(f"{ctx.digests.get(r) or _io.sha256_file(tmp / r)}  {r}\n" for r in rels))
     return {"files": len(rels)}

@@ -340,6 +340,42 @@ def test_memory_images_from_the_pool_equal_the_serial_ones(release, tmp_path):
     assert [r["memory"] for r in a] == [r["memory"] for r in b] == [r["memory"] for r in recs]
 
 
+def test_memory_images_are_rendered_a_chunk_of_routes_at_a_time(release, tmp_path, monkeypatch):
+    import copy
+
+    from pipeline import _export_records
+
+    out, _, _ = release
+    recs = [r for sp in ("train", "val", "test") for r in _io.read_jsonl(out / "routes" / f"{sp}.jsonl")]
+    jobs = [(r["route_id"], r["coordinates"], r["sub_routes"], False) for r in recs[:3]]
+    rendered = _export_records.render_memory_chunk(jobs)  # bytes only: nothing is written
+    assert [[e for e, _ in route] for route in rendered] == [r["memory"] for r in recs[:3]]
+    for route, r in zip(rendered, recs[:3]):
+        for (_, files), m in zip(route, r["memory"]):
+            assert [rel for rel, _ in files] == [m["path"]]
+            assert files[0][1] == (out / m["path"]).read_bytes()
+    seen = []
+    monkeypatch.setattr(_export_records, "MEMORY_CHUNK_ROUTES", 2)
+    monkeypatch.setattr(_export_records, "render_memory_chunk",
+                        lambda batch: seen.append(len(batch)) or [_export_records._route_memory(j) for j in batch])
+    a = copy.deepcopy(recs)
+    export.write_memory_images(a, tmp_path / "small", steps=False, workers=1)
+    assert seen and max(seen) == 2 and sum(seen) == len({r["route_id"] for r in recs})
+    assert [r["memory"] for r in a] == [r["memory"] for r in recs]
+
+
+def test_checksums_list_the_files_in_the_order_of_their_paths(release, tmp_path):
+    for rel in ("a-b/x", "a/b", "a.b", "a/b-c/d", "b", "a/a", "A/z", "a/b c"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(rel)
+    want = [p.relative_to(tmp_path).as_posix() for p in sorted(tmp_path.rglob("*")) if p.is_file()]
+    assert export.release_files(tmp_path) == want and want[:2] == ["A/z", "a/a"]
+    out, _, _ = release
+    listed = [ln.split("  ", 1)[1] for ln in (out / "checksums.sha256").read_text().splitlines()]
+    assert listed == [p.relative_to(out).as_posix() for p in sorted(out.rglob("*"))
+                      if p.is_file() and p.name != "checksums.sha256"]
+
+
 # --------------------------------------------------------------------------- Hugging Face, Croissant, osmnx
 
 
