@@ -43,6 +43,8 @@ STAGE     = $(PY) -m pipeline
 #   RELEASE_URL       export   the release's web page (default: the config's [release] url)
 #   VERSION           evaluate the release version to export and score (default v1;
 #                              it is in export's path, but eval/ is not)
+# SCHEDULER (panos, ranker, landmarks; not sticky, it changes no output): a Dask
+# scheduler address or local:N to run the work on (docs/CLUSTER.md).
 STAMPS := $(D)/.make
 # $(call neq,A,B): non-empty when the strings A and B differ.
 neq = $(if $(subst x$(1),,x$(2))$(subst x$(2),,x$(1)),1)
@@ -167,7 +169,7 @@ $(D)/routes.jsonl: $(D)/graph/stats.json $(CFG) $(call code,routes) | $(VENV)/.i
 # rewrites the index but not the summary), so it is the stage's completion marker.
 panos: $(D)/panos/summary.json ## a 360 panorama at every environment node + its views per route heading, panos/env/ (PROVIDER=...)
 $(D)/panos/summary.json: $(D)/routes.jsonl $(D)/graph/stats.json $(CFG) $(STAMP_PROVIDER) $(call code,panos) | $(VENV)/.installed
-	$(STAGE) panos --region $(REGION) $(if $(PROVIDER),--provider $(PROVIDER))
+	$(STAGE) panos --region $(REGION) $(if $(PROVIDER),--provider $(PROVIDER)) $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 
 pairs: $(D)/pairs/tasks.jsonl ## sample "which is the better landmark" pairs for the crowd
 $(D)/pairs/tasks.jsonl: $(D)/panos/summary.json $(CFG) $(call code,pairs) | $(VENV)/.installed
@@ -185,11 +187,11 @@ endif
 
 ranker: $(D)/ranker/model.pt ## train the Siamese Huber-rank landmark scorer (+ curve.png, scores.parquet)
 $(D)/ranker/model.pt: $(D)/crowd/judgements.jsonl $(CFG) $(call code,ranker) | $(VENV)/.installed
-	$(STAGE) ranker --region $(REGION) --judgements $< --panos $(D)/panos --out $(D)/ranker
+	$(STAGE) ranker --region $(REGION) --judgements $< --panos $(D)/panos --out $(D)/ranker $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 
 landmarks: $(D)/landmarks.jsonl ## choose 3 landmarks per route (exact submodular selection) + landmark_plots/
 $(D)/landmarks.jsonl: $(D)/graph/stats.json $(D)/routes.jsonl $(D)/panos/summary.json $(D)/ranker/model.pt $(CFG) $(call code,landmarks) | $(VENV)/.installed
-	$(STAGE) landmarks --region $(REGION) --graph $(D)/graph --routes $(D)/routes.jsonl --panos $(D)/panos --out $@
+	$(STAGE) landmarks --region $(REGION) --graph $(D)/graph --routes $(D)/routes.jsonl --panos $(D)/panos --out $@ $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 
 descriptions: $(D)/crowd/descriptions.jsonl ## route descriptions (simulated describer, or the app's export with CROWD=app)
 follows: $(D)/crowd/follows.jsonl ## walks following the descriptions + the Human row, follows_summary.json (simulated followers, or CROWD=app)

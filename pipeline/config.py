@@ -104,6 +104,69 @@ def check_url(value: str, *, where: str) -> str:
     return value
 
 
+@dataclass(frozen=True)
+class ComputeConfig:
+    """Settings of the ``[compute]`` section: where the per-node stages run (``pipeline.compute``, docs/CLUSTER.md).
+
+    ``--scheduler`` and ``$DASK_SCHEDULER_ADDRESS`` override ``scheduler``.
+    """
+
+    #: A Dask scheduler ("tcp://host:8786"), "local:N" for N worker processes the stage starts and stops,
+    #: or "" for this machine's pool (the default).
+    scheduler: str = ""
+    #: Seconds to wait for the scheduler, and for its first worker, before giving up.
+    connect_timeout_s: float = 10.0
+
+
+#: The address schemes Dask's communication layer knows.
+SCHEDULER_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss", "inproc")
+
+
+def check_scheduler(value: str, *, where: str) -> str:
+    """Return a Dask scheduler address in its full form (``tcp://host:port`` or ``local:N``), or raise naming ``where``.
+
+    ``host:port`` means ``tcp://host:port``; ``local`` is ``local:<CPU count>``.
+    """
+    text = value.strip() if isinstance(value, str) else ""
+    hint = ("a Dask scheduler address such as 'tcp://host:8786', or 'local:N' for N worker processes on this "
+            "machine")
+    if text == "local":
+        return f"local:{os.cpu_count() or 1}"
+    if text.startswith("local:"):
+        n = text[len("local:"):]
+        if n.isdigit() and 1 <= int(n) <= 1024:
+            return f"local:{int(n)}"
+        msg = f"{where} must be {hint}; got {value!r} (N is a whole number from 1 to 1024)."
+        raise ConfigError(msg)
+    full = text if "://" in text else f"tcp://{text}"
+    ok = bool(text) and not any(c.isspace() for c in text)
+    if ok:
+        try:
+            parts = urlsplit(full)
+            ok = parts.scheme in SCHEDULER_SCHEMES and (bool(parts.hostname) or parts.scheme == "inproc")
+            ok = ok and parts.port != 0 and not parts.path.strip("/") and not parts.query
+        except ValueError:  # a port that is no number, an unclosed IPv6 bracket
+            ok = False
+    if not ok:
+        msg = f"{where} must be {hint}; got {value!r}."
+        raise ConfigError(msg)
+    return full
+
+
+def compute_config(region: "RegionConfig | None") -> ComputeConfig:
+    """Read and check the ``[compute]`` section of a region config (the defaults without a region)."""
+    if region is None:
+        return ComputeConfig()
+    where = f"{region._where()} [compute]"
+    cfg = dataclass_from_section(ComputeConfig, region.section("compute"), where=where)
+    if cfg.scheduler:
+        check_scheduler(cfg.scheduler, where=f"{where} scheduler")
+    if not 0 < cfg.connect_timeout_s <= 3600:
+        msg = f"{where} connect_timeout_s must be more than 0 and at most 3600 seconds, got {cfg.connect_timeout_s!r}."
+        raise ConfigError(msg)
+    return cfg
+
+
 def release_config(region: "RegionConfig") -> ReleaseConfig:
     """Read and check the ``[release]`` section of a region config."""
     where = f"{region._where()} [release]"

@@ -49,6 +49,7 @@ from core.io import atomic_path, write_jsonl
 
 from . import _select
 from .artifacts import read_edges, read_jsonl_artifact, read_nodes, read_pano_index
+from .compute import Cluster, Scheduler, chunked, connected
 
 log = logging.getLogger(__name__)
 
@@ -332,8 +333,8 @@ def _check_scores(df: pd.DataFrame, where: str) -> pd.DataFrame:
     return df
 
 
-def ranker_scores(panos_dir: Path, ranker_dir: Path) -> pd.DataFrame:
-    """Score every indexed view with the trained ranker (``ranking.score.scores_for``)."""
+def ranker_scores(panos_dir: Path, ranker_dir: Path, cluster: Cluster | None = None) -> pd.DataFrame:
+    """Score every indexed view with the trained ranker (``ranking.score.scores_for``), on ``cluster`` if given."""
     hint = "train one with `make ranker`, or pass --scores FILE (Parquet or CSV with columns pano_id, score)"
     if not (ranker_dir / "model.pt").exists():
         cached = ranker_dir / "scores.parquet"
@@ -346,7 +347,9 @@ def ranker_scores(panos_dir: Path, ranker_dir: Path) -> pd.DataFrame:
     except ImportError as e:
         msg = f"The ranker code (ranking.score) cannot be imported ({e}); {hint}."
         raise RankerMissingError(msg) from e
-    return _check_scores(scores_for(panos_dir, ranker_dir), f"ranker scores from {str(ranker_dir)!r}")
+    scores = scores_for(panos_dir, ranker_dir) if cluster is None else scores_for(panos_dir, ranker_dir,
+                                                                                  scheduler=cluster)
+    return _check_scores(scores, f"ranker scores from {str(ranker_dir)!r}")
 
 
 # ---------------------------------------------------------------------------
@@ -516,7 +519,8 @@ def _pair_with_views(routes: list[dict], paths: StagePaths,
     return jobs, n_views
 
 
-def _score_views(paths: StagePaths, known_panos: set[str], jobs: list[tuple[dict, list]]) -> dict[str, float]:
+def _score_views(paths: StagePaths, known_panos: set[str], jobs: list[tuple[dict, list]],
+                 cluster: Cluster | None = None) -> dict[str, float]:
     """Every candidate view's raw score, from the --scores table or the trained ranker."""
     if paths.scores is not None:
         scores = read_scores_file(paths.scores)
@@ -528,7 +532,7 @@ def _score_views(paths: StagePaths, known_panos: set[str], jobs: list[tuple[dict
                    f"e.g. {unknown[0]!r}; score the views of this panos dir.")
             raise InputFileError(msg)
     else:
-        scores = ranker_scores(paths.panos_dir, paths.ranker_dir)
+        scores = ranker_scores(paths.panos_dir, paths.ranker_dir, cluster)
         where = f"the ranker in {str(paths.ranker_dir)!r}"
     score_of = dict(zip(scores["pano_id"], scores["score"].astype(float)))
     needed = {p for _, ids in jobs for p in ids[1:-1] if p is not None}
@@ -540,32 +544,70 @@ def _score_views(paths: StagePaths, known_panos: set[str], jobs: list[tuple[dict
     return score_of
 
 
+#: Routes per task on a Dask cluster: about 64 ms of solving against a few ms of Dask per task.
+ROUTES_PER_TASK = 64
+
+
+@dataclass(frozen=True)
+class _RouteInputs:
+    """What every route's selection needs besides the route: sent once to each worker on a cluster."""
+
+    is_int: np.ndarray
+    lengths: EdgeLengths
+    cfg: LandmarksConfig
+
+
+def _select_one(r: dict, pano_ids: list, score_of: dict[str, float], inputs: _RouteInputs) -> dict[str, Any] | Skip:
+    node_list = [int(x) for x in r["nodes"]]
+    if len(node_list) < 2:
+        return Skip(r["route_id"], "too_few_views", "route has fewer than two nodes")
+    if max(node_list) >= inputs.is_int.size or min(node_list) < 0:
+        msg = f"Route {r['route_id']!r} names node ids outside the graph; rerun the routes stage."
+        raise InputFileError(msg)
+    cum = inputs.lengths.along(node_list, route_id=r["route_id"])
+    return select_landmarks(r["route_id"], node_list, pano_ids, cum, inputs.is_int[node_list], score_of, inputs.cfg)
+
+
+def _select_chunk(inputs: _RouteInputs, chunk: list[tuple[dict, list, dict]]) -> list:
+    """The task on a Dask worker: :func:`_select_one` for each (route, its pano ids, their scores) of ``chunk``."""
+    return [_select_one(r, pano_ids, scores, inputs) for r, pano_ids, scores in chunk]
+
+
 def _select_all(jobs: list[tuple[dict, list]], nodes: pd.DataFrame, edges: pd.DataFrame,
-                score_of: dict[str, float], cfg: LandmarksConfig) -> tuple[list[dict], list[Skip]]:
-    """Run :func:`select_landmarks` on every route; return the records and the skips."""
+                score_of: dict[str, float], cfg: LandmarksConfig,
+                cluster: Cluster | None = None) -> tuple[list[dict], list[Skip]]:
+    """Run :func:`select_landmarks` on every route, here or on ``cluster``; return the records and the skips."""
     is_int = np.zeros(int(nodes["node_id"].max()) + 1, dtype=bool)
     is_int[nodes["node_id"].to_numpy(np.int64)] = nodes["is_intersection"].to_numpy(bool)
-    lengths = EdgeLengths(edges)
-    records, skips = [], []
-    for r, pano_ids in tqdm(jobs, desc="landmarks", unit="route", leave=False):
-        node_list = [int(x) for x in r["nodes"]]
-        if len(node_list) < 2:
-            skips.append(Skip(r["route_id"], "too_few_views", "route has fewer than two nodes"))
-            continue
-        if max(node_list) >= is_int.size or min(node_list) < 0:
-            msg = f"Route {r['route_id']!r} names node ids outside the graph; rerun the routes stage."
-            raise InputFileError(msg)
-        cum = lengths.along(node_list, route_id=r["route_id"])
-        res = select_landmarks(r["route_id"], node_list, pano_ids, cum, is_int[node_list], score_of, cfg)
-        (skips if isinstance(res, Skip) else records).append(res)
-    return records, skips
+    inputs = _RouteInputs(is_int, EdgeLengths(edges), cfg)
+    bar = tqdm(total=len(jobs), desc="landmarks" if cluster is None else "landmarks (dask)", unit="route",
+               leave=False)
+    if cluster is None:
+        results = []
+        for r, pano_ids in jobs:
+            results.append(_select_one(r, pano_ids, score_of, inputs))
+            bar.update(1)
+    else:  # a route and the scores of its views per task; the graph once per worker
+        chunks = [[(r, ids, {p: score_of[p] for p in ids[1:-1] if p is not None}) for r, ids in chunk]
+                  for chunk in chunked(jobs, ROUTES_PER_TASK)]
+        by_chunk = {}
+        for i, part in cluster.map_chunks(_select_chunk, chunks, cluster.share(inputs), name="landmarks"):
+            by_chunk[i] = part
+            bar.update(len(part))
+        results = [res for i in range(len(chunks)) for res in by_chunk[i]]
+    bar.close()
+    records = [res for res in results if not isinstance(res, Skip)]
+    return records, [res for res in results if isinstance(res, Skip)]
 
 
-def choose_landmarks(cfg: LandmarksConfig, paths: StagePaths) -> list[dict]:
+def choose_landmarks(cfg: LandmarksConfig, paths: StagePaths, *,
+                     scheduler: Scheduler | Cluster | None = None) -> list[dict]:
     """Run the landmarks stage: check the inputs, choose every route's landmarks, write them and the plots.
 
     Returns the written records. Every problem with the inputs raises one
     :class:`~core.errors.InputFileError` (or ``EmptyRegionError``) and writes nothing.
+    ``scheduler`` (a Dask address or an open cluster, pipeline/compute.py)
+    scores the views and selects the landmarks on its workers, with the same output.
     """
     t0 = time.perf_counter()
     nodes = read_nodes(paths.graph_dir, ("node_id", "lat", "lon", "is_intersection"))
@@ -574,8 +616,9 @@ def choose_landmarks(cfg: LandmarksConfig, paths: StagePaths) -> list[dict]:
     index = read_pano_index(paths.panos_dir, ("pano_id", "node_id"))
     known_panos = set(index["pano_id"].astype(str))
     jobs, n_views = _pair_with_views(routes, paths, known_panos)
-    score_of = _score_views(paths, known_panos, jobs)
-    records, skips = _select_all(jobs, nodes, edges, score_of, cfg)
+    with connected(scheduler) as cluster:
+        score_of = _score_views(paths, known_panos, jobs, cluster)
+        records, skips = _select_all(jobs, nodes, edges, score_of, cfg, cluster)
 
     reasons = Counter(s.reason for s in skips)
     if not records:

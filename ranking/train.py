@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from core.errors import ConfigError, InputFileError
 from core.io import atomic_path, read_jsonl, sha256_file, write_json
+from pipeline.compute import connected, resolve_scheduler
 from pipeline.config import REGIONS_DIR, dataclass_from_section, load_region
 
 from ._data import load_image_cache, load_index, quiet, region_of
@@ -608,6 +609,8 @@ def run(args) -> int:
         "lr": args.lr, "threads": args.threads, "input_size": args.input_size, "backbone": args.backbone,
         "resnet_weights": args.resnet_weights, "unit": args.unit,
     })
+    toml = REGIONS_DIR / f"{regions[0]}.toml"  # [compute]: where the views are scored after training
+    scheduler = resolve_scheduler(getattr(args, "scheduler", None), load_region(toml) if toml.is_file() else None)
     progress = not (getattr(args, "quiet", False) or quiet())
     metrics = fit_from_files(args.judgements, args.panos, args.out, model_cfg=model_cfg, cfg=cfg,
                              regions=regions, resume=args.resume, progress=progress)
@@ -622,8 +625,10 @@ def run(args) -> int:
              "n/a" if acc is None else f"{acc:.3f}", held,
              metrics["best_epoch"], metrics["epochs_run"], metrics["timing"]["train_seconds"], args.out)
     if not args.no_score:
-        for panos, region in zip(args.panos, regions):
-            name = "scores.parquet" if len(args.panos) == 1 else f"scores_{region}.parquet"
-            df = scores_for(panos, args.out, unit=cfg.unit, device=cfg.device, out=Path(args.out) / name)
-            log.info("Scored %s %s views of %s -> %s", f"{len(df):,}", cfg.unit, region, Path(args.out) / name)
+        with connected(scheduler) as cluster:
+            for panos, region in zip(args.panos, regions):
+                name = "scores.parquet" if len(args.panos) == 1 else f"scores_{region}.parquet"
+                df = scores_for(panos, args.out, unit=cfg.unit, device=cfg.device, out=Path(args.out) / name,
+                                scheduler=cluster)
+                log.info("Scored %s %s views of %s -> %s", f"{len(df):,}", cfg.unit, region, Path(args.out) / name)
     return 0

@@ -6,6 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+from pipeline.compute import add_scheduler_argument
 from pipeline.config import dataclass_from_section, load_region
 
 
@@ -23,11 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-gap-m", type=float, help="smallest admissible gap in metres (default: config)")
     parser.add_argument("--plots", type=int,
                         help="draw a PNG for the first N selected routes (default: config, else 6)")
+    add_scheduler_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from pipeline import landmarks
     from pipeline.artifacts import RegionPaths
+    from pipeline.compute import resolve_scheduler
 
     region = load_region(args.region)
     where = f"{region.path} [landmarks]"
@@ -43,5 +46,5 @@ def run(args: argparse.Namespace) -> int:
         out=args.out or paths.landmarks,
         scores=args.scores,
         ranker_dir=args.ranker or paths.ranker_dir,
-    ))
+    ), scheduler=resolve_scheduler(args.scheduler, region))
     return 0

@@ -2,7 +2,8 @@
 
 The implementation is :mod:`pipeline.panoramas.stage`; settings come from the
 defaults, then the region's ``[panos]`` section, then ``$PROVIDER``, then the
-command line.
+command line. ``--scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``, or the region's
+``[compute] scheduler``) runs the nodes on a Dask cluster (docs/CLUSTER.md).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import os
 from pathlib import Path
 
 from core.errors import ConfigError
+from pipeline.compute import add_scheduler_argument
 from pipeline.config import dataclass_from_section, load_region
 from pipeline.panoramas.base import PROVIDERS, PanosConfig, validate_config
 
@@ -50,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="for --provider folder: the CSV file,lat,lon,heading[,date] (default <folder>/index.csv)")
     parser.add_argument("--refetch-missing", action="store_true",
                         help="ask again for nodes an earlier run found no imagery for")
+    add_scheduler_argument(parser)
+
 
 
 def resolve_settings(args: argparse.Namespace) -> tuple[PanosConfig, Path, Path, Path]:
@@ -107,9 +111,12 @@ def resolve_settings(args: argparse.Namespace) -> tuple[PanosConfig, Path, Path,
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipeline.compute import resolve_scheduler
     from pipeline.panoramas import stage
 
     cfg, graph_dir, routes_path, out_dir = resolve_settings(args)
+    scheduler = resolve_scheduler(args.scheduler, load_region(args.region) if args.region else None)
     stage.attach_panoramas(cfg, graph_dir=graph_dir, routes_path=routes_path, out_dir=out_dir,
-                           limit_routes=args.limit_routes, refetch_missing=bool(args.refetch_missing))
+                           limit_routes=args.limit_routes, refetch_missing=bool(args.refetch_missing),
+                           scheduler=scheduler)
     return 0

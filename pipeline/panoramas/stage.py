@@ -32,15 +32,18 @@ at any point, even by SIGKILL, is resumed by running the same command: finished
 images are kept, the index is rebuilt from the journal, and only what is missing
 is fetched. Settings an image depends on (size, views, provider, radius) are
 fingerprinted; changing them makes the images again.
+
+On a Dask cluster (``--scheduler``, pipeline/compute.py, docs/CLUSTER.md) the
+nodes are computed by the workers (``_cluster``: the same ``_node.make_node``
+as the local pool's workers) and this process places their files with the same
+writer and journals them: the same files, journal and resume.
 """
 
 from __future__ import annotations
 
 import contextlib
-import errno
 import fcntl
 import hashlib
-import io
 import json
 import logging
 import multiprocessing as mp
@@ -58,14 +61,16 @@ import pandas as pd
 from tqdm import tqdm
 
 from core.errors import EmptyRegionError, ProviderError, Talk2NavError
-from core.geo import haversine_m
 from core.io import write_json, write_jsonl, write_parquet
 
 from ..artifacts import PANO_INDEX_SCHEMA, PANO_VIEWS, read_edges, read_nodes, read_routes
+from ..compute import Cluster, Scheduler
 from ..envgraph import Coverage
-from ._http import BadImageError, run_bounded, scrub, verify_image_bytes
-from ._kernels import cut_views
-from .base import OutputWriteError, PanoRequest, PanoResult, PanosConfig
+from . import _cluster
+from ._http import BadImageError, run_bounded
+from ._kernels import cut_views  # noqa: F401  (bench/panos_stage.py warms the view kernel through the stage)
+from ._node import NodeContext, encode_image, make_node, prepare_image, write_error  # noqa: F401  (prepare_image: the stage's API)
+from .base import OutputWriteError, PanoRequest, PanosConfig
 from .environment import (  # noqa: F401  (NodeJob, jobs_from_routes: the stage's job API, used by tests)
     NodeJob,
     check_density,
@@ -84,7 +89,6 @@ log = logging.getLogger(__name__)
 
 #: The journal keys of a panorama's five files: the panorama and its views.
 FILE_KEYS = ("path", *(f"view_{v}" for v in PANO_VIEWS))
-_DISK_FULL = {errno.ENOSPC, errno.EDQUOT} if hasattr(errno, "EDQUOT") else {errno.ENOSPC}
 DEFAULT_NETWORK_WORKERS = 16
 #: Group commit: the journal is fsync'ed at most this often (every line is
 #: flushed to the OS at once, so a killed process loses nothing; an fsync per
@@ -96,12 +100,14 @@ JOURNAL_SYNC_S = 0.5
 
 
 def attach_panoramas(cfg: PanosConfig, *, graph_dir: Path, routes_path: Path, out_dir: Path,
-                     limit_routes: int | None = None, refetch_missing: bool = False) -> dict[str, Any]:
+                     limit_routes: int | None = None, refetch_missing: bool = False,
+                     scheduler: Scheduler | Cluster | None = None) -> dict[str, Any]:
     """Run the panos stage: a panorama for every node ``[panos] coverage`` and ``spacing_m`` select.
 
-    ``limit_routes`` keeps the first N routes (a quick look). Logs one summary
-    line and raises when too little imagery was found (:func:`check_outcome`);
-    returns the counts.
+    ``limit_routes`` keeps the first N routes (a quick look); ``scheduler``
+    runs the nodes on a Dask cluster (pipeline/compute.py) instead of this
+    machine's pool, with the same outputs. Logs one summary line and raises
+    when too little imagery was found (:func:`check_outcome`); returns the counts.
     """
     t0 = time.perf_counter()
     routes = read_routes(routes_path, limit=limit_routes)
@@ -110,7 +116,7 @@ def attach_panoramas(cfg: PanosConfig, *, graph_dir: Path, routes_path: Path, ou
     jobs = plan_jobs(routes, nodes, edges, Coverage(cfg.coverage, cfg.spacing_m, cfg.corridor_m),
                      routes_path=routes_path)
     summary = fetch_panoramas(jobs, routes, cfg, out_dir=out_dir, graph_dir=graph_dir,
-                              refetch_missing=refetch_missing, graph=(nodes, edges))
+                              refetch_missing=refetch_missing, graph=(nodes, edges), scheduler=scheduler)
     env = summary.get("environment") or {}
     log.info(
         "Panoramas for %s of %s nodes (%s coverage, %s) from %s: %s found, %s missing, %s failed; wrote %s images "
@@ -178,7 +184,7 @@ class Journal:
             if time.monotonic() - self._synced >= JOURNAL_SYNC_S:
                 self.sync()
         except OSError as e:
-            raise _write_error(e, self.path) from None
+            raise write_error(e, self.path) from None
 
     def sync(self) -> None:
         """fsync the journal: what it holds survives a power cut too."""
@@ -242,7 +248,7 @@ class State:
 # --------------------------------------------------------------------------- the run
 
 
-def fetch_panoramas(
+def fetch_panoramas(  # noqa: PLR0913  (the run's parts)
     jobs: list[NodeJob],
     routes: list[dict],
     cfg: PanosConfig,
@@ -252,13 +258,16 @@ def fetch_panoramas(
     refetch_missing: bool = False,
     provider=None,
     graph: tuple[pd.DataFrame, pd.DataFrame] | None = None,
+    scheduler: Scheduler | Cluster | None = None,
 ) -> dict[str, Any]:
     """Fetch every job's panorama, cut its views into ``out_dir``; write the index files and the environment graph.
 
     ``provider`` overrides ``get_provider(cfg.provider, ...)`` (tests and
     benchmarks pass their own). ``graph`` is the city graph's ``(nodes, edges)``
     (read from ``graph_dir`` when not given; without either no ``env/`` is
-    written). Returns the counts for the summary line.
+    written). ``scheduler`` (a Dask address or an open cluster) computes the
+    nodes on its workers; this process writes them. Returns the counts for the
+    summary line.
     """
     if graph is None and graph_dir is not None and (Path(graph_dir) / "edges.parquet").exists():
         graph = (read_nodes(graph_dir), read_edges(graph_dir, columns=("u", "v", "length_m", "bearing_deg")))
@@ -274,7 +283,8 @@ def fetch_panoramas(
         todo, reused = _plan(jobs, state, cfg, out_dir, refetch_missing=refetch_missing)
         cache_dir = (Path(cfg.cache_dir) if cfg.cache_dir else out_dir / "cache") if cfg.cache else None
         # A run refused before its first node (bad key) leaves no outputs behind.
-        run = _Fetch(cfg, out_dir, graph_dir, cache_dir, journal, state, fp, provider=provider, started=resumed)
+        run = _Fetch(cfg, out_dir, graph_dir, cache_dir, journal, state, fp, provider=provider, started=resumed,
+                     scheduler=scheduler)
         interrupted: BaseException | None = None
         try:
             if todo:
@@ -289,7 +299,7 @@ def fetch_panoramas(
                     counts = write_outputs(jobs, routes, state, cfg, out_dir, graph=graph)
             except OSError as e:
                 if interrupted is None:
-                    raise _write_error(e, out_dir / "index.parquet") from None
+                    raise write_error(e, out_dir / "index.parquet") from None
             shutil.rmtree(out_dir / ".tmp", ignore_errors=True)
         if interrupted is not None:
             raise interrupted
@@ -299,7 +309,7 @@ def fetch_panoramas(
             try:
                 write_json(out_dir / "summary.json", summary)
             except OSError as e:
-                raise _write_error(e, out_dir / "summary.json") from None
+                raise write_error(e, out_dir / "summary.json") from None
         return counts
 
 
@@ -354,9 +364,15 @@ class _Fetch:
     started: bool = False
     written: int = 0
     first_failure: str = ""
+    #: A Dask scheduler (or an open cluster) to compute the nodes on, else this machine's pool.
+    scheduler: Scheduler | Cluster | None = None
 
     def fetch(self, todo: list[NodeJob]) -> None:
-        """Process ``todo``, journalling each node's records as it finishes."""
+        """Process ``todo``, journalling each node's records as it finishes (its files placed first)."""
+        if self.scheduler is not None:
+            self._journal(_cluster.outcomes(self.scheduler, todo, self.cfg, self.fp, graph_dir=self.graph_dir,
+                                            provider=self.provider))
+            return
         cfg = self.cfg
         cpu = False  # a provider object handed in is shared by threads
         if self.provider is None:
@@ -369,8 +385,13 @@ class _Fetch:
             j = todo[0]
             preflight(PanoRequest(j.node_id, j.lat, j.lon, float(j.headings[0])))
         ctx = _Context(self.provider, cfg, self.out_dir, self.fp)
-        for outcome in _execute(ctx, todo, workers=workers, cpu_bound=cpu, graph_dir=self.graph_dir,
-                                cache_dir=self.cache_dir):
+        self._journal(_execute(ctx, todo, workers=workers, cpu_bound=cpu, graph_dir=self.graph_dir,
+                               cache_dir=self.cache_dir))
+
+    def _journal(self, outcomes) -> None:
+        for outcome in outcomes:
+            for rel, data in outcome.pop("files", ()):  # computed elsewhere (a Dask worker): placed here
+                place_image(self.out_dir, rel, data, self.cfg)
             self.started = True
             self.journal.append(outcome["records"])
             for r in outcome["records"]:
@@ -447,12 +468,7 @@ def _exclusive(out_dir: Path):
 # --------------------------------------------------------------------------- workers
 
 
-@dataclass
-class _Context:
-    provider: Any
-    cfg: PanosConfig
-    out_dir: Path
-    fp: str
+_Context = NodeContext
 
 
 _WORKER_CTX: _Context | None = None
@@ -508,121 +524,11 @@ def _execute(ctx: _Context, todo: list[NodeJob], *, workers: int, cpu_bound: boo
 
 
 def process_job(ctx: _Context, job: NodeJob) -> dict:
-    """Fetch one node, write its panorama and four views per heading; return journal records."""
-    cfg = ctx.cfg
-    req = PanoRequest(job.node_id, job.lat, job.lon, float(job.headings[0]))
-    try:
-        result = ctx.provider.fetch(req)
-    except Talk2NavError:
-        raise
-    except OSError as e:
-        if e.errno in _DISK_FULL:
-            raise _write_error(e, ctx.out_dir / "cache") from None
-        result = PanoResult.failed(_reason(e))
-    except Exception as e:  # a provider bug fails this node, not a 400,000-node run
-        result = PanoResult.failed(_reason(e))
-    if result.status == "found":
-        try:
-            equi = prepare_image(result.image, cfg.width, cfg.height)
-        except ValueError as e:
-            result = PanoResult.failed(str(e))
-    if result.status != "found":
-        status = result.status if result.status in ("missing", "failed") else "failed"
-        reason = result.reason or ("no imagery" if status == "missing" else "the provider gave no reason")
-        rec = {"kind": "node", "fp": ctx.fp, "node_id": job.node_id, "status": status, "reason": _scrubbed(reason)}
-        return {"node_id": job.node_id, "status": status, "reason": rec["reason"], "records": [rec]}
-
-    records = []
-    pano_lat = job.lat if result.pano_lat is None else float(result.pano_lat)
-    pano_lon = job.lon if result.pano_lon is None else float(result.pano_lon)
-    dist = float(haversine_m(job.lat, job.lon, pano_lat, pano_lon))
-    yaw = float(result.north_offset_deg) % 360.0
-    rel = image_rel(cfg.provider, job.node_id, cfg.image_format)
-    sha, size = write_image(ctx.out_dir, rel, equi, cfg)  # the node's one panorama, as the provider gave it
-    for h in job.headings:
-        pid = pano_id_for(cfg.provider, job.node_id, h)
-        views = cut_views(equi, yaw, float(h), fov_deg=cfg.view_fov_deg, size=cfg.view_size)
-        shard = rel.rsplit("/", 1)[0]
-        rel_views = {v: f"{shard}/{pid}.{v}.{cfg.image_format}" for v in PANO_VIEWS}
-        sizes = {"path": size}
-        for v in PANO_VIEWS:
-            _, sizes[f"view_{v}"] = write_image(ctx.out_dir, rel_views[v], views[v], cfg)
-        records.append(
-            {
-                "kind": "pano",
-                "fp": ctx.fp,
-                "pano_id": pid,
-                "source_pano_id": _scrubbed(result.source_pano_id or f"{cfg.provider}-{job.node_id}"),
-                "node_id": job.node_id,
-                "lat": job.lat,
-                "lon": job.lon,
-                "pano_lat": pano_lat,
-                "pano_lon": pano_lon,
-                "distance_m": round(dist, 2),
-                "heading_deg": float(h),
-                "north_offset_deg": yaw,
-                "capture_date": result.capture_date,
-                "attribution": _scrubbed(result.attribution or ""),
-                "license": result.license or "",
-                "provider": cfg.provider,
-                "path": rel,
-                **{f"view_{v}": rel_views[v] for v in PANO_VIEWS},
-                "sha256": sha,
-                "width": int(equi.shape[1]),
-                "height": int(equi.shape[0]),
-                "view_fov_deg": float(cfg.view_fov_deg),
-                "view_size": int(cfg.view_size),
-                # Journal only: a file whose size differs on resume (cut short by a power cut) is made again.
-                "sizes": sizes,
-            }
-        )
-    records.append({"kind": "node", "fp": ctx.fp, "node_id": job.node_id, "status": "found", "reason": ""})
-    return {"node_id": job.node_id, "status": "found", "reason": "", "records": records}
-
-
-def prepare_image(image, width: int, height: int) -> np.ndarray:
-    """Decode (if bytes) and check a provider image; return H x W x 3 uint8 at the configured size.
-
-    Raises ``ValueError`` with a sentence for anything that is not a 2:1 image.
-    """
-    from PIL import Image
-
-    if image is None:
-        raise ValueError("the provider reported an image but returned none")
-    if isinstance(image, (bytes, bytearray, memoryview)):
-        try:
-            verify_image_bytes(bytes(image))
-        except BadImageError as e:
-            raise ValueError(f"the provider's image is not whole: {e}") from None
-        with Image.open(io.BytesIO(bytes(image))) as im:
-            arr = np.asarray(im.convert("RGB"))
-    else:
-        arr = np.asarray(image)
-        if arr.ndim == 2:
-            arr = np.repeat(arr[:, :, None], 3, axis=2)
-        if arr.ndim != 3 or arr.shape[2] not in (3, 4):
-            raise ValueError(f"the provider's image has shape {arr.shape!r}, not H x W x 3")
-        arr = arr[:, :, :3]
-        if arr.dtype != np.uint8:
-            arr = np.clip(arr, 0, 255).astype(np.uint8)
-    h, w = arr.shape[:2]
-    if w != 2 * h:
-        raise ValueError(f"the image is {w} x {h}, not a 2:1 equirectangular panorama")
-    if (w, h) != (width, height):
-        arr = np.asarray(Image.fromarray(arr).resize((width, height), Image.Resampling.LANCZOS))
-    return np.ascontiguousarray(arr)
-
-
-def encode_image(arr: np.ndarray, cfg: PanosConfig) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    im = Image.fromarray(np.ascontiguousarray(arr))
-    if cfg.image_format == "png":
-        im.save(buf, format="PNG", optimize=False, compress_level=6)
-    else:
-        im.save(buf, format="JPEG", quality=cfg.jpeg_quality, optimize=False)
-    return buf.getvalue()
+    """Fetch one node, write its panorama and four views per heading in place; return its journal records."""
+    outcome = make_node(ctx, job)
+    for rel, data in outcome.pop("files"):
+        place_image(ctx.out_dir, rel, data, ctx.cfg)
+    return outcome
 
 
 def _write_bytes(fh, data: bytes) -> None:
@@ -631,7 +537,14 @@ def _write_bytes(fh, data: bytes) -> None:
 
 
 def write_image(out_dir: Path, rel: str, arr: np.ndarray, cfg: PanosConfig) -> tuple[str, int]:
-    """Encode ``arr`` and place it at ``out_dir/rel`` atomically; return the file's sha256 and size.
+    """Encode ``arr`` and place it at ``out_dir/rel`` atomically (:func:`place_image`); return its sha256 and size."""
+    data = encode_image(arr, cfg)
+    place_image(out_dir, rel, data, cfg)
+    return hashlib.sha256(data).hexdigest(), len(data)
+
+
+def place_image(out_dir: Path, rel: str, data: bytes, cfg: PanosConfig) -> None:
+    """Place the encoded image ``data`` at ``out_dir/rel`` atomically.
 
     The bytes go to ``out_dir/.tmp``, are read back and compared with what the
     encoder gave to prove the file is whole, and renamed; on any error nothing
@@ -640,7 +553,6 @@ def write_image(out_dir: Path, rel: str, arr: np.ndarray, cfg: PanosConfig) -> t
     ``durable = true`` each file is also fsync'ed before the rename (safe
     against power cuts, at one disk flush per file).
     """
-    data = encode_image(arr, cfg)
     final = out_dir / rel
     tmp_dir = out_dir / ".tmp"
     tmp = tmp_dir / f"{final.name}.{os.getpid()}.{threading.get_ident()}.tmp"
@@ -657,13 +569,12 @@ def write_image(out_dir: Path, rel: str, arr: np.ndarray, cfg: PanosConfig) -> t
     except OSError as e:
         with contextlib.suppress(OSError):
             tmp.unlink()
-        raise _write_error(e, final) from None
+        raise write_error(e, final) from None
     except BadImageError as e:
         with contextlib.suppress(OSError):
             tmp.unlink()
         msg = f"{str(final)!r} did not read back as a whole image after writing ({e}); is the disk failing?"
         raise OutputWriteError(msg) from None
-    return hashlib.sha256(data).hexdigest(), len(data)
 
 
 def _check_written(path: Path, data: bytes) -> None:
@@ -682,27 +593,6 @@ def _size(path: Path) -> int:
         return -1
 
 
-def _write_error(e: OSError, path: Path) -> OutputWriteError:
-    if e.errno in _DISK_FULL:
-        msg = (
-            f"No space left on the device while writing {str(path)!r}; free some space and run the same command "
-            "again: finished images are kept and only the rest is fetched."
-        )
-    else:
-        msg = f"Cannot write {str(path)!r} ({e.strerror or e}); check the output folder's permissions and space."
-    err = OutputWriteError(msg)
-    err.errno = e.errno
-    return err
-
-
-def _reason(e: BaseException) -> str:
-    return _scrubbed(f"{type(e).__name__}: {e}")
-
-
-def _scrubbed(text):
-    if text is None:
-        return None
-    return scrub(text)
 
 
 # --------------------------------------------------------------------------- outputs

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pipeline.compute import add_scheduler_argument
+
 
 def add_arguments(parser) -> None:
     """Add the ``ranker`` stage's options to ``parser``; flags left out take the region config's ``[ranker]``."""
@@ -30,6 +32,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--unit", choices=["front", "panorama"], help="what the judged images are (default front)")
     parser.add_argument("--resume", action="store_true", help="start from --out/model.pt (must match the config)")
     parser.add_argument("--no-score", action="store_true", help="skip scoring every indexed view after training")
+    add_scheduler_argument(parser)  # where the views are scored (pipeline/compute.py)
 
 
 def run(args) -> int:
