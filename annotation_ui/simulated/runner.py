@@ -494,9 +494,11 @@ def crowd_pass_through_app(region: str, out: Path, *, n_workers: int, seed: int,
               f"workers qualified, {len(errors):,} errors, printed above).", file=sys.stderr)
         return 1
     if followers > 0 and has_graph and not follow["stored"] and not counts["follows"]:
+        sampled = (f"; [crowd] follow_share = {follow_share:g} follows only a sample of the routes, which may hold "
+                   "none of a small region's: raise it" if follow_share < 1 else "")
         print(f"error: the simulated followers walked no description ({follow.get('qualified', 0):,} of "
               f"{n_workers:,} qualified; a follower never walks a route it described, so at least two describers "
-              f"must qualify; {len(errors):,} errors, printed above).", file=sys.stderr)
+              f"must qualify; {len(errors):,} errors, printed above){sampled}.", file=sys.stderr)
         return 1
     return 0
 

@@ -122,3 +122,15 @@ def test_a_follow_share_out_of_range_is_refused_with_one_line(tmp_path, monkeypa
     assert len(err) == 1 and err[0].startswith("error: ")
     assert ("[crowd] follow_share" if where == "toml" else "--follow-share") in err[0]
     assert not (tmp_path / "bad" / "descriptions.jsonl").exists()
+
+
+def test_a_follow_share_that_samples_no_route_says_so(tmp_path, monkeypatch, capsys):
+    from app_helpers import REGION
+
+    share = min(_u(f"{REGION}-0-0"), _u(f"{REGION}-0-1")) / 2  # below both routes: nothing is sampled
+    rc, out = _pass(tmp_path, monkeypatch, "none", "--follow-share", f"{share:.8f}")
+    assert rc == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("error: the simulated followers walked no description") and "follow_share" in last
+    descs = [json.loads(line) for line in (out / "descriptions.jsonl").read_text().splitlines()]
+    assert {d["route_id"] for d in descs} == {f"{REGION}-0-0", f"{REGION}-0-1"}  # exported all the same
