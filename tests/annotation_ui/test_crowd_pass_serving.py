@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 
@@ -91,7 +90,12 @@ def test_the_follow_share_is_a_fixed_sample_by_route_that_grows_with_the_share()
 
 
 def _u(route_id: str) -> float:
-    return int.from_bytes(hashlib.sha256(f"follow-share:{route_id}".encode()).digest()[:8], "big") / 2.0**64
+    """The smallest share whose sample holds ``route_id`` (to 1e-9), found through ``in_follow_share`` itself."""
+    lo, hi = 0.0, 1.0
+    while hi - lo > 1e-9:
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if in_follow_share(route_id, mid) else (mid, hi)
+    return hi
 
 
 def test_a_pass_with_a_follow_share_walks_only_the_sampled_routes(tmp_path, monkeypatch):
