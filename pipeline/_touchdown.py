@@ -36,10 +36,12 @@ What this module guarantees, so that both navigators walk every gold path:
 
 What it cannot change: a route that enters a node with fewer than two links
 (a dead end, or a one-way street when the graph honours ``oneway``) cannot be
-walked by their navigators. Such records are written anyway (the same
-episodes as ``routes/``) and counted in ``graph.touchdown.records_not_walkable``
-with a warning; a pedestrian graph (``ignore_oneway = true``, as Touchdown's
-is) avoids them.
+walked by their navigators. The route sampler never ends a route at such a
+node (``dead_end_destination``); on a pedestrian graph (``ignore_oneway =
+true``, as Touchdown's is) that leaves none. On a one-way graph the records
+that pass through a one-way street are written anyway (the same episodes as
+``routes/``) and counted in ``graph.touchdown.records_not_walkable`` with a
+warning.
 
 The exact values stay beside the Touchdown files: ``graph/nodes_precise.csv``
 (``panoid,node_id,yaw,yaw_deg,lat,lng``) and ``graph/links_precise.csv``

@@ -372,6 +372,11 @@ def sample_routes(
     destination are drawn uniformly among the endpoints of their clusters (the
     routes stage passes the nodes that will have a panorama, so a route starts
     and ends at a location of the environment).
+
+    A destination has at least two links out: Touchdown's and ORAR's
+    navigators refuse to enter a node with fewer (a dead end, or the inside of
+    a one-way street), so a route ending there could not be walked by them.
+    Such pairs are dropped before any A* (``dead_end_destination``).
     """
     s = settings
     labels = cluster_nodes(graph, s.k_clusters, s.seed)
@@ -384,6 +389,7 @@ def sample_routes(
             else np.unique(np.asarray(endpoints, dtype=np.int64)))
     sampler = PairSampler(csr.lat[ends], csr.lon[ends], labels[ends], s.k_clusters, s.max_length_m)
     bound = LandmarkBound(csr, landmarks) if landmarks > 0 else None
+    out_links = np.diff(csr.indptr)
     routes: list[dict] = []
     seen_seq: set[tuple[int, ...]] = set()
     seen_pair: set[tuple[int, int]] = set()
@@ -402,6 +408,9 @@ def sample_routes(
             reasons["duplicate"] += 1
             continue
         seen_pair.add((src, dst))
+        if out_links[dst] < 2:  # a dead end (or a one-way street's interior): see the docstring
+            reasons["dead_end_destination"] += 1
+            continue
         found = "too_long_landmarks" if far else route(src, dst, s.max_length_m)
         if isinstance(found, str):
             reasons[found] += 1

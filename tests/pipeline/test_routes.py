@@ -78,6 +78,7 @@ def test_routes_obey_constraints(helsinki_graph):
         assert r["length_m"] == pytest.approx(sum(length[a, b] for a, b in zip(nodes[:-1], nodes[1:])), abs=1e-2)
         assert SETTINGS.min_length_m <= r["length_m"] <= SETTINGS.max_length_m
         assert inter[nodes[1:-1]].sum() >= SETTINGS.min_intersections
+        assert sum(u == nodes[-1] for u, _ in length) >= 2, "the destination has 2 links out"
         assert labels[nodes[0]] == r["source_cluster"] != r["dest_cluster"] == labels[nodes[-1]]
         assert len(r["headings_deg"]) == len(nodes)
         assert r["headings_deg"][0] == pytest.approx(bearing[nodes[0], nodes[1]], abs=1e-3)
@@ -332,9 +333,11 @@ def _check_routes(g, routes, labels, s):
     e = g.edges
     length = dict(zip(zip(e["u"].tolist(), e["v"].tolist()), e["length_m"].tolist()))
     inter = g.nodes["is_intersection"].to_numpy()
+    out_links = np.bincount(e["u"].to_numpy(), minlength=len(g.nodes))
     for r in routes:
         nodes = r["nodes"]
         assert len(set(nodes)) == len(nodes)
+        assert out_links[nodes[-1]] >= 2, "Touchdown's navigator can enter the destination"
         assert r["length_m"] == pytest.approx(sum(length[a, b] for a, b in zip(nodes[:-1], nodes[1:])), abs=1e-2)
         assert s.min_length_m <= r["length_m"] <= s.max_length_m
         assert inter[nodes[1:-1]].sum() == r["n_intersections"] >= s.min_intersections
@@ -362,7 +365,9 @@ def test_san_francisco_routes_obey_constraints_and_repeat(sf_graph):
     _check_routes(sf_graph, routes, labels, s)
     again, _, again_reasons = sample_routes(sf_graph, 300, settings=s, region="sf", progress=False)
     assert again == routes and again_reasons == reasons
-    routed = sum(v for k, v in reasons.items() if k not in ("too_long_straight_line", "too_long_landmarks"))
+    assert reasons["dead_end_destination"] > 0, "the one-way graph has destinations a navigator cannot enter"
+    unrouted = ("too_long_straight_line", "too_long_landmarks", "dead_end_destination")
+    routed = sum(v for k, v in reasons.items() if k not in unrouted)
     assert routed < 2 * len(routes), f"most A* searches give a route ({reasons})"
 
 
