@@ -1,6 +1,7 @@
 """Benchmark the ``panos`` stage (render provider) on a Dask ``LocalCluster`` beside this machine's local pool.
 
     .venv/bin/python bench/dask.py [--region data/regions/helsinki.toml] [--n 160] [--workers 2] [--repeats 2]
+        [--nodes-per-task N] [--nanny-default]
 
 It plans the region's jobs as the stage does, takes every j-th of them (``--n``
 nodes, the plan's mix of headings) and runs ``stage.fetch_panoramas`` on them
@@ -11,17 +12,29 @@ repeats, so the machine's load falls on every mode alike):
   process pool; its workers write the files);
 - ``local, 1 process``: ``workers = 1`` (inline: the per-node cost with no pool);
 - ``dask 1 worker`` and ``dask 2 workers``: ``--scheduler`` on a fresh
-  ``LocalCluster(processes=True, threads_per_worker=1)`` (its start is timed
-  apart), the workers computing and this process writing.
+  ``LocalCluster(processes=True, threads_per_worker=1)`` configured as
+  ``--scheduler local:N`` configures it (``pipeline.compute.LOCAL_CLUSTER_CONFIG``;
+  its start is timed apart), the workers computing and this process writing;
+- with ``--nanny-default``, ``dask 2 workers, the nanny's
+  MALLOC_TRIM_THRESHOLD_``: the same with the environment Dask's nanny gives
+  its workers by default, which ``local:N`` leaves out (a ``dask worker``
+  elsewhere has it unless told otherwise, docs/CLUSTER.md).
 
 CPU ms per panorama counts every process of the run (this one, with the
 in-process scheduler, and the pool's or the cluster's workers, sampled every
-50 ms). "Marginal" is the CPU of a run of ``--n`` nodes less that of a run of
-``--k`` (fresh folders; a cluster is warmed by one more ``--k`` run first), per
-node of the difference: the fixed cost of a run (the pool's start, the
-workers' imports and scenes, the index) cancels out. On free cores throughput
-is the cores over it, so it is the figure that survives a shared machine's
-load; "whole run" is the n-node run's CPU over its nodes, start-up included.
+100 ms; a process that has exited is counted by the one that reaped it; the
+sampler's own CPU, which grows with the wall time, is left out).
+"Marginal" is the CPU of a run of ``--n`` nodes less that of a run of ``--k``
+(fresh folders), per node of the difference: the fixed cost of a run (the
+pool's start, the workers' imports and scenes, the index) cancels out. Every
+mode is warmed by one more ``--k`` run first (the pool's forkserver and its
+imports, this process's renderer, a cluster's workers), so that what only the
+first run of a process pays counts in neither. On free cores throughput is the
+cores over it, so it is the figure that survives a shared machine's load;
+"whole run" is the n-node run's CPU over its nodes, start-up included. The
+client's share ("of which this process") is what a cluster run needs of the
+machine the stage runs on. Every figure is the median over the repeats; "vs
+local pool" is the median of each repeat's ratio to that repeat's pool.
 
 Panoramas/s is the steady wall rate of the n-node run: the nodes journalled
 between the 20th and the 90th percentile of its completions over the time
@@ -43,6 +56,7 @@ import json
 import os
 import platform
 import shutil
+import statistics
 import sys
 import tempfile
 import threading
@@ -53,6 +67,8 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "out"
 # This file is bench/dask.py: with bench/ on the path, `import dask` (inside distributed) would find it.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+#: The Dask setting that keeps the nanny's MALLOC_TRIM_THRESHOLD_ from the workers (pipeline.compute).
+MALLOC = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 PINNED = {v: "1" for v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
 
 
@@ -82,42 +98,49 @@ class _Clock:
 
 
 class _CPU:
-    """CPU seconds of this process and every process below it (pool workers, Dask workers), sampled while it runs."""
+    """CPU seconds of this process and every process below it (pool workers, Dask workers), sampled while it runs.
+
+    Each process counts its own CPU and that of its children it has reaped
+    (``children_user``, ``children_system``), so a pool worker that exits is
+    still counted, by the process that waited for it (this one, or the pool's
+    forkserver).
+    """
 
     def __init__(self):
         import psutil
 
         self._psutil, self._me = psutil, psutil.Process()
-        self._seen: dict[int, float] = {}
         self._stop = threading.Event()
-        self._t0 = self._cpu(self._me)
+        self._t0, self._c0 = self._tree(), self._cpu(self._me)
         self.timeline: list[tuple[float, float]] = []  # (time, CPU seconds so far, every process)
-        self._before: dict[int, float] = {}
         self._thread = threading.Thread(target=self._poll, daemon=True)
         self._thread.start()
 
-    def _cpu(self, proc) -> float:
+    @staticmethod
+    def _cpu(proc, reaped: bool = False) -> float:
         t = proc.cpu_times()
-        return t.user + t.system
+        return t.user + t.system + ((t.children_user + t.children_system) if reaped else 0.0)
 
-    def _total(self) -> float:
-        return self._cpu(self._me) - self._t0 + sum(v - self._before.get(pid, 0.0) for pid, v in self._seen.items())
+    def _tree(self) -> float:
+        total = 0.0
+        for proc in (self._me, *self._me.children(recursive=True)):
+            try:
+                total += self._cpu(proc, reaped=True)
+            except self._psutil.Error:  # gone between listing and reading: its parent counts it once reaped
+                pass
+        return total
 
     def _poll(self) -> None:
-        while not self._stop.wait(0.05):
-            for child in self._me.children(recursive=True):
-                try:
-                    self._seen[child.pid] = self._cpu(child)
-                except self._psutil.Error:
-                    pass
-            self.timeline.append((time.perf_counter(), self._total()))
+        while not self._stop.wait(0.1):
+            self.timeline.append((time.perf_counter(), self._tree() - self._t0 - time.thread_time()))
+        self.own = time.thread_time()  # this sampler's CPU (some ms a sample): not the stage's
 
-    def stop(self, before: dict[int, float]) -> tuple[float, float]:
-        """CPU seconds since the start (every process, less what those in ``before`` had used; this one alone)."""
-        self._before = before
+    def stop(self) -> tuple[float, float]:
+        """CPU seconds since the start, less this sampler's own: every process, and this one alone."""
         self._stop.set()
         self._thread.join()
-        return self._total(), self._cpu(self._me) - self._t0
+        time.sleep(0.2)  # the pool's last workers reaped
+        return self._tree() - self._t0 - self.own, self._cpu(self._me) - self._c0 - self.own
 
     def at(self, t: float) -> float:
         """CPU seconds used by ``t`` (interpolated between samples)."""
@@ -127,32 +150,17 @@ class _CPU:
         return float(np.interp(t, ts, cs))
 
 
-def _children_cpu() -> dict[int, float]:
-    import psutil
-
-    out = {}
-    for child in psutil.Process().children(recursive=True):
-        try:
-            t = child.cpu_times()
-            out[child.pid] = t.user + t.system
-        except psutil.Error:
-            pass
-    return out
-
-
 def _run(stage, clock, ctx, label: str, scheduler=None, workers: int = 1) -> dict:
     sample, routes, cfg, graph, tmp = ctx
     out = tmp / label
     shutil.rmtree(out, ignore_errors=True)
     clock.times.clear()
-    before = _children_cpu()
     cpu = _CPU()
-    cpu._before = before
     t = time.perf_counter()
     stage.fetch_panoramas(sample, routes, cfg.replace(workers=workers), out_dir=out, graph_dir=graph,
                           scheduler=scheduler)
     wall = time.perf_counter() - t
-    total, client = cpu.stop(before)
+    total, client = cpu.stop()
     nodes, ta, tb = clock.window()
     return {"wall_s": wall, "panos_per_s": nodes / (tb - ta), "cpu_s": total, "client_cpu_s": client,
             "cpu_s_per_pano": total / len(sample),
@@ -160,7 +168,9 @@ def _run(stage, clock, ctx, label: str, scheduler=None, workers: int = 1) -> dic
 
 
 def _local_mode(stage, clock, ctx, label: str, workers: int, k: int) -> dict:
+    """Warm up (the pool's forkserver and its imports, this process's renderer), then run k and then n nodes."""
     sample = ctx[0]
+    _run(stage, clock, (sample[:k], *ctx[1:]), f"{label}-k", workers=workers)
     k_run = _run(stage, clock, (sample[:k], *ctx[1:]), f"{label}-k", workers=workers)
     return _marginal(k_run, _run(stage, clock, ctx, label, workers=workers), len(sample), k)
 
@@ -175,19 +185,28 @@ def _rss() -> int:
     return psutil.Process().memory_info().rss
 
 
+def _minflt() -> int:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 def _marginal(k_run: dict, n_run: dict, n: int, k: int) -> dict:
     """``n_run`` with the marginal CPU per panorama of the nodes it has beyond ``k_run``'s."""
     return {**n_run, "marginal_cpu_s_per_pano": (n_run["cpu_s"] - k_run["cpu_s"]) / (n - k),
             "marginal_client_cpu_s_per_pano": (n_run["client_cpu_s"] - k_run["client_cpu_s"]) / (n - k)}
 
 
-def _dask_mode(stage, compute, clock, workers: int, ctx, k: int) -> dict:
-    """Start a LocalCluster of ``workers`` processes (as ``--scheduler local:N`` does), warm it, run k then n nodes."""
+def _dask_mode(stage, compute, clock, workers: int, ctx, k: int, config: dict | None = None) -> dict:
+    """Start a LocalCluster of ``workers`` processes (as ``--scheduler local:N`` does), warm it, run k then n nodes.
+
+    ``config``: Dask settings instead of ``compute.LOCAL_CLUSTER_CONFIG``.
+    """
     import dask
     import distributed
 
     t = time.perf_counter()
-    with dask.config.set(compute.LOCAL_CLUSTER_CONFIG), distributed.LocalCluster(
+    with dask.config.set(config or compute.LOCAL_CLUSTER_CONFIG), distributed.LocalCluster(
             n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
             silence_logs=40) as local, distributed.Client(local) as client:
         start_s = time.perf_counter() - t
@@ -196,7 +215,10 @@ def _dask_mode(stage, compute, clock, workers: int, ctx, k: int) -> dict:
         warm = _run(stage, clock, (sample[:k], *ctx[1:]), f"dask{workers}-k", cluster)
         k_run = _run(stage, clock, (sample[:k], *ctx[1:]), f"dask{workers}-k", cluster)
         cluster.bytes_shared = cluster.bytes_sent = cluster.bytes_received = cluster.tasks = 0  # the n-node run's
-        res = _marginal(k_run, _run(stage, clock, ctx, f"dask{workers}", cluster), len(sample), k)
+        faults = sum(client.run(_minflt).values())
+        res = _marginal(k_run, _run(stage, clock, ctx, f"dask{workers}" + ("-env" if config else ""), cluster),
+                        len(sample), k)
+        faults = (sum(client.run(_minflt).values()) - faults) / len(sample)
         futures = client.map(_noop, range(200), pure=False)
         t = time.perf_counter()
         client.gather(futures)
@@ -204,7 +226,8 @@ def _dask_mode(stage, compute, clock, workers: int, ctx, k: int) -> dict:
         rss = max(client.run(_rss).values())
         return {**res, "start_s": start_s, "warm_s": warm["wall_s"], "tasks": cluster.tasks, "noop_task_ms": noop_ms,
                 "bytes_shared": cluster.bytes_shared, "bytes_sent": cluster.bytes_sent,
-                "bytes_received": cluster.bytes_received, "worker_rss_mib": rss / 2**20}
+                "bytes_received": cluster.bytes_received, "worker_rss_mib": rss / 2**20,
+                "worker_page_faults_per_pano": faults}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,7 +239,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=160, help="nodes in the sample (every j-th planned job)")
     ap.add_argument("--k", type=int, default=32, help="nodes of the short run the marginal CPU subtracts")
     ap.add_argument("--workers", type=int, default=2, help="processes of the local pool and of the bigger cluster")
-    ap.add_argument("--repeats", type=int, default=2, help="runs of every mode (the best steady rate is kept)")
+    ap.add_argument("--repeats", type=int, default=2, help="runs of every mode (the medians are reported)")
+    ap.add_argument("--nodes-per-task", type=int, help="nodes a render task (default: the stage's)")
+    ap.add_argument("--nanny-default", action="store_true",
+                    help="also run the bigger cluster with the Dask nanny's MALLOC_TRIM_THRESHOLD_=65536, which "
+                         "--scheduler local:N leaves out")
     args = ap.parse_args(argv)
     os.environ.update(PINNED)
     os.environ.setdefault("TQDM_DISABLE", "1")
@@ -229,6 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.panoramas.base import PanosConfig
     from pipeline.panoramas.environment import plan_jobs
 
+    if args.nodes_per_task:
+        _cluster.RENDER_NODES_PER_TASK = args.nodes_per_task
+
     region = load_region(args.region)
     cfg = dataclass_from_section(PanosConfig, region.section("panos"), where=f"{args.region} [panos]")
     graph = Path(args.graph or ROOT / "data" / region.name / "graph")
@@ -239,38 +269,56 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, list[dict]] = {}
     same = {}
     clock = _Clock(stage)
+    w = args.workers
+    env_label = f"dask {w} workers, the nanny's MALLOC_TRIM_THRESHOLD_"
     with tempfile.TemporaryDirectory(prefix="dask-bench-") as tmp_s:
         tmp = Path(tmp_s)
         ctx = (sample, routes, cfg, graph, tmp)
+
+        def nanny_default() -> dict:
+            try:
+                return _dask_mode(stage, compute, clock, w, ctx, args.k,
+                                  config={**compute.LOCAL_CLUSTER_CONFIG, MALLOC: 65536})
+            finally:  # the nanny sets it in this process too: keep it from the other modes' workers
+                os.environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+
         for rep in range(args.repeats):
-            order = [("local pool", lambda: _local_mode(stage, clock, ctx, "pool", args.workers, args.k)),
+            order = [("local pool", lambda: _local_mode(stage, clock, ctx, "pool", w, args.k)),
                      ("local, 1 process", lambda: _local_mode(stage, clock, ctx, "inline", 1, args.k)),
                      ("dask 1 worker", lambda: _dask_mode(stage, compute, clock, 1, ctx, args.k)),
-                     (f"dask {args.workers} workers",
-                      lambda: _dask_mode(stage, compute, clock, args.workers, ctx, args.k))]
+                     (f"dask {w} workers", lambda: _dask_mode(stage, compute, clock, w, ctx, args.k))]
+            if args.nanny_default:
+                order.append((env_label, nanny_default))
             for label, fn in order if rep % 2 == 0 else order[::-1]:  # alternate, so the machine's load evens out
-                runs.setdefault(label, []).append({**fn(), "load_avg": os.getloadavg()[0]})
+                runs.setdefault(label, []).append({**fn(), "load_avg": os.getloadavg()[0], "repeat": rep})
                 print(f"  repeat {rep + 1}: {label}: {json.dumps(runs[label][-1])}", file=sys.stderr)
         ref = _hashes(tmp / "pool")
-        for name in ("inline", "dask1", f"dask{args.workers}"):
-            got = _hashes(tmp / name)
-            same[name] = {"files": len(got), "identical": got == ref}
+        for name in ("inline", "dask1", f"dask{w}", f"dask{w}-env"):
+            if (tmp / name).exists():
+                got = _hashes(tmp / name)
+                same[name] = {"files": len(got), "identical": got == ref}
 
     n, per_task = len(sample), _cluster.RENDER_NODES_PER_TASK
-    rows = {label: {**max(rs, key=lambda r: r["panos_per_s"]), "all_panos_per_s": [r["panos_per_s"] for r in rs]}
-            for label, rs in runs.items()}
-    pool = rows["local pool"]["panos_per_s"]
+    pool_rate = {r["repeat"]: r["panos_per_s"] for r in runs["local pool"]}
+    pool_cpu = statistics.median(r["marginal_cpu_s_per_pano"] for r in runs["local pool"])
+    rows = {}
+    for label, rs in runs.items():
+        row = {key: statistics.median(r[key] for r in rs) for key in rs[0] if isinstance(rs[0][key], (int, float))}
+        row["vs_pool"] = statistics.median(r["panos_per_s"] / pool_rate[r["repeat"]] for r in rs)
+        row["all_panos_per_s"] = [r["panos_per_s"] for r in rs]
+        rows[label] = row
     inline_ms = 1000 / rows["local, 1 process"]["panos_per_s"]
     d1_ms = 1000 / rows["dask 1 worker"]["panos_per_s"]
-    dn = rows[f"dask {args.workers} workers"]
+    dn = rows[f"dask {w} workers"]
     print(f"\n{region.name}: {len(jobs):,} planned nodes; sample {n} nodes "
           f"({sum(len(j.headings) for j in sample)} view sets), {cfg.width} x {cfg.height}, {cfg.view_size} px views; "
-          f"steady rate (20th to 90th percentile of completions), best of {args.repeats}; {per_task} nodes a task\n")
-    print("| mode | panoramas/s (steady, wall) | vs local pool | CPU ms per panorama, marginal (all processes) | "
-          "of which this process | local pool's CPU / this | CPU ms per panorama, whole run | run wall (s) | "
-          "cluster start (s) | bytes per panorama (shared + chunks + results) | worker RSS (MiB) | load |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
-    pool_cpu = min(r["marginal_cpu_s_per_pano"] for r in runs["local pool"])
+          f"steady rate (20th to 90th percentile of completions); medians of {args.repeats} repeats; "
+          f"{per_task} nodes a task\n")
+    print("| mode | panoramas/s (steady, wall) | vs local pool (same repeat) | CPU ms per panorama, marginal (all "
+          "processes) | of which this process (the client) | local pool's CPU / this | CPU ms per panorama, whole run "
+          "| run wall (s) | cluster start (s) | bytes per panorama (shared + chunks + results) | worker page faults "
+          "per panorama | worker RSS (MiB) | load |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|")
     for label, r in rows.items():
         b = ""
         if "bytes_sent" in r:
@@ -279,25 +327,25 @@ def main(argv: list[str] | None = None) -> int:
                  f"{r['bytes_received'] / n / 1024:,.1f} KiB)")
         start = f"{r['start_s']:.1f}" if "start_s" in r else ""
         rss = f"{r['worker_rss_mib']:,.0f}" if "worker_rss_mib" in r else ""
-        cpu = r["best_marginal_cpu_s_per_pano"] = min(x["marginal_cpu_s_per_pano"] for x in runs[label])
-        whole = r["best_cpu_s_per_pano"] = min(x["cpu_s_per_pano"] for x in runs[label])
-        client = min(x["marginal_client_cpu_s_per_pano"] for x in runs[label])
-        print(f"| {label} | {r['panos_per_s']:.2f} | {r['panos_per_s'] / pool:.0%} | {cpu * 1000:.0f} | "
-              f"{client * 1000:.0f} | {pool_cpu / cpu:.0%} | {whole * 1000:.0f} | {r['wall_s']:.1f} | {start} | {b} | "
-              f"{rss} | {r['load_avg']:.1f} |")
+        faults = f"{r['worker_page_faults_per_pano']:,.0f}" if "worker_page_faults_per_pano" in r else ""
+        cpu, client = r["marginal_cpu_s_per_pano"], r["marginal_client_cpu_s_per_pano"]
+        print(f"| {label} | {r['panos_per_s']:.2f} | {r['vs_pool']:.0%} | {cpu * 1000:.0f} | {client * 1000:.0f} | "
+              f"{pool_cpu / cpu:.0%} | {r['cpu_s_per_pano'] * 1000:.0f} | {r['wall_s']:.1f} | {start} | {b} | "
+              f"{faults} | {rss} | {r['load_avg']:.1f} |")
     overhead = (d1_ms - inline_ms) * per_task
-    cpu_overhead = (rows["dask 1 worker"]["best_marginal_cpu_s_per_pano"]
-                    - rows["local, 1 process"]["best_marginal_cpu_s_per_pano"]) * per_task * 1000
-    print(f"\n{args.workers} workers: {dn['panos_per_s'] / pool:.0%} of the local pool's steady wall rate, "
-          f"{pool_cpu / dn['best_marginal_cpu_s_per_pano']:.0%} of its CPU efficiency (goal >= 85 %); overhead per "
-          f"task (1 worker against one local process, {per_task} nodes a task): {overhead:+.1f} ms wall, "
-          f"{cpu_overhead:+.1f} ms CPU; an empty task's round trip: {rows['dask 1 worker']['noop_task_ms']:.1f} ms "
-          f"(1 worker), {dn['noop_task_ms']:.1f} ms ({args.workers}); outputs byte-identical to the local pool's: "
+    cpu_overhead = (rows["dask 1 worker"]["marginal_cpu_s_per_pano"]
+                    - rows["local, 1 process"]["marginal_cpu_s_per_pano"]) * per_task * 1000
+    print(f"\n{w} workers: {dn['vs_pool']:.0%} of the local pool's steady wall rate, "
+          f"{pool_cpu / dn['marginal_cpu_s_per_pano']:.0%} of its CPU efficiency (goal >= 85 %); the client's CPU: "
+          f"{dn['marginal_client_cpu_s_per_pano'] * 1000:.1f} ms a panorama; overhead per task (1 worker against one "
+          f"local process, {per_task} nodes a task): {overhead:+.1f} ms wall, {cpu_overhead:+.1f} ms CPU; an empty "
+          f"task's round trip: {rows['dask 1 worker']['noop_task_ms']:.1f} ms (1 worker), {dn['noop_task_ms']:.1f} ms "
+          f"({w}); outputs byte-identical to the local pool's: "
           + ", ".join(f"{k_} {v['identical']} ({v['files']} files)" for k_, v in same.items()))
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "dask.json").write_text(json.dumps({
         "region": region.name, "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
-        "python": platform.python_version(), "n": n, "nodes_per_task": per_task, "runs": rows,
+        "python": platform.python_version(), "n": n, "nodes_per_task": per_task, "runs": rows, "all_runs": runs,
         "compare": same, "load_avg": os.getloadavg()}, indent=2))
     return 0
 

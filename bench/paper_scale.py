@@ -6,6 +6,7 @@ Usage::
     .venv/bin/python bench/paper_scale.py [--region data/regions/sf-paper.toml] [--routes N]
         [--fractions 0.125,0.25,0.5,1] [--out bench/out/paper_scale] [--database-url URL]
         [--workers-per-item 1] [--set SECTION.KEY=VALUE ...] [--stop-after STAGE] [--resume] [--keep-db]
+        [--scheduler ADDRESS|local:N]
 
 For each fraction ``f`` the chain runs from scratch on ``round(f * N)`` routes
 (``N``: ``--routes``, default the config's ``[routes] n``) in a data folder of
@@ -21,6 +22,10 @@ empty database, timed on its own here); ``python -m annotation_ui.simulated
 --through-app`` (the labelled simulated crowd describes every route and follows
 the descriptions through the real app over HTTP); ``curate``; ``export
 --allow-unreviewed``; ``evaluate`` with the oracle and with the random walk.
+With ``--scheduler ADDRESS`` (or ``local:N``) the panos, ranker, landmarks and
+export stages run their work on that Dask cluster (docs/CLUSTER.md), as
+``make ... SCHEDULER=ADDRESS`` does; it is part of the settings a ``--resume``
+compares and is named in the results' header.
 
 The app runs on PostgreSQL: ``--database-url`` (default ``$DATABASE_URL_TEST``)
 names a server and a database whose credentials may create databases; each
@@ -207,28 +212,34 @@ def database_bytes(url: str) -> int:
 # ----------------------------------------------------------------- the stages
 
 
-def stages(region: str, d: Path) -> list[tuple[str, list[str]]]:
-    """The chain of ``make demo`` (Makefile recipes, same modules and arguments) for region ``region`` in ``d``."""
+def stages(region: str, d: Path, scheduler: str | None = None) -> list[tuple[str, list[str]]]:
+    """The chain of ``make demo`` (Makefile recipes, same modules and arguments) for region ``region`` in ``d``.
+
+    ``scheduler`` (``--scheduler``: a Dask address or ``local:N``) goes to the stages that take it, as
+    ``make ... SCHEDULER=...`` passes it: panos, ranker, landmarks and export.
+    """
     st = [PY, "-m", "pipeline"]
     rel = d / "release" / "v1"
+    dask = ["--scheduler", scheduler] if scheduler else []
     return [
         ("osm", [*st, "osm", "--region", region]),
         ("graph", [*st, "graph", "--region", region]),
         ("routes", [*st, "routes", "--region", region]),
-        ("panos", [*st, "panos", "--region", region]),
+        ("panos", [*st, "panos", "--region", region, *dask]),
         ("pairs", [*st, "pairs", "--region", region, "--panos", str(d / "panos"), "--out",
                    str(d / "pairs" / "tasks.jsonl")]),
         ("simulate-rank", [*st, "simulate-rank", "--tasks", str(d / "pairs" / "tasks.jsonl"), "--panos",
                            str(d / "panos"), "--region", region, "--out", str(d / "crowd" / "judgements.jsonl")]),
         ("ranker", [*st, "ranker", "--region", region, "--judgements", str(d / "crowd" / "judgements.jsonl"),
-                    "--panos", str(d / "panos"), "--out", str(d / "ranker")]),
+                    "--panos", str(d / "panos"), "--out", str(d / "ranker"), *dask]),
         ("landmarks", [*st, "landmarks", "--region", region, "--graph", str(d / "graph"), "--routes",
-                       str(d / "routes.jsonl"), "--panos", str(d / "panos"), "--out", str(d / "landmarks.jsonl")]),
+                       str(d / "routes.jsonl"), "--panos", str(d / "panos"), "--out", str(d / "landmarks.jsonl"),
+                       *dask]),
         ("import+publish", [PY, "-m", "annotation_ui", "import", "--region", region, "--publish"]),
         ("crowd", [PY, "-m", "annotation_ui.simulated", "--region", region, "--through-app", "--out",
                    str(d / "crowd") + "/"]),
         ("curate", [*st, "curate", "--region", region]),
-        ("export", [*st, "export", "--region", region, "--version", "v1", "--allow-unreviewed"]),
+        ("export", [*st, "export", "--region", region, "--version", "v1", "--allow-unreviewed", *dask]),
         ("evaluate-oracle", [*st, "evaluate", "--release", str(rel), "--split", "all", "--baseline", "oracle",
                              "--out", str(d / "eval" / "oracle.json")]),
         ("evaluate-random", [*st, "evaluate", "--release", str(rel), "--split", "all", "--baseline", "random",
@@ -396,7 +407,7 @@ def run_fraction(args, fraction: float, n_routes: int, name: str) -> dict:
     d = fdir / name
     rows, failed = [], None
     try:
-        for stage, argv in stages(name, d):
+        for stage, argv in stages(name, d, args.scheduler):
             if args.stop_after and rows and rows[-1]["stage"] == args.stop_after:
                 break
             before, db0 = snapshot(fdir / name), database_bytes(db_url)
@@ -499,8 +510,9 @@ def _fmt_s(s: float | None) -> str:
 
 def fraction_table(r: dict) -> str:
     f = r["facts"]
-    lines = [f"### Fraction {r['fraction']:g}: {r['routes_asked']:,} routes asked, {f.get('routes') or 0:,} sampled",
-             "",
+    merged = f" (merged from the run in {r['merged_from']})" if r.get("merged_from") else ""
+    lines = [f"### Fraction {r['fraction']:g}: {r['routes_asked']:,} routes asked, {f.get('routes') or 0:,} sampled"
+             + merged, "",
              f"Graph {f.get('graph_nodes') or 0:,} nodes / {f.get('graph_edges') or 0:,} edges; "
              f"{f.get('panorama_nodes') or 0:,} panorama nodes ({f.get('panorama_images') or 0:,} images); ranker "
              f"held-out accuracy {f.get('ranker_val_accuracy') or float('nan'):.3f} ({f.get('ranker_pairs') or 0:,}"
@@ -588,7 +600,8 @@ def write_results(args, results: list[dict], full_routes: int) -> Path:
     parts = [f"# Paper-scale build: {args.region.name}, {full_routes:,} routes at fractions {fractions}", "",
              f"Command: `{cmd}`", "",
              f"Machine: {os.cpu_count()} CPUs, load average at the end {os.getloadavg()[0]:.1f}; describers per "
-             f"route {args.workers_per_item}; overrides: {', '.join(args.set) or 'none'}.", ""]
+             f"route {args.workers_per_item}; overrides: {', '.join(args.set) or 'none'}; panos, ranker, landmarks "
+             f"and export on {f'--scheduler {args.scheduler}' if args.scheduler else 'this machine'}.", ""]
     for r in results:
         parts += [fraction_table(r), ""]
     parts += ["### Growth with the route count", "",
@@ -629,6 +642,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--keep-db", action="store_true", help="keep each fraction's database (the last one survives)")
     p.add_argument("--resume", action="store_true",
                    help="keep the fractions of <out>/summary.json that finished under the same settings; run the rest")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run panos, ranker, landmarks and export on this Dask scheduler (tcp://host:8786) or on "
+                        "local:N, N worker processes here (docs/CLUSTER.md; default: this machine's pools)")
+    p.add_argument("--merge", type=Path, action="append", default=[], metavar="DIR",
+                   help="add the finished fractions of DIR/summary.json, another run of the same region file and "
+                        "options (an earlier day's, say), to the tables and the growth fit; this run's fractions "
+                        "win (repeatable)")
     args = p.parse_args(argv)
     args.region = args.region.resolve()
     args.out = args.out.resolve()
@@ -663,7 +683,10 @@ def check_args(args) -> tuple[list[float], int, str]:
         msg = f"--stop-after {args.stop_after!r} is not a stage (one of {', '.join(names)})"
         raise HarnessError(msg)
     args.overrides = parse_set(args.set)
-    from pipeline.config import load_region
+    from pipeline.config import check_scheduler, load_region
+
+    if args.scheduler:
+        args.scheduler = check_scheduler(args.scheduler, where="--scheduler")
 
     cfg = load_region(args.region)  # the region's own checks, before anything is written
     full = args.routes if args.routes is not None else cfg.routes.n
@@ -675,7 +698,8 @@ def check_args(args) -> tuple[list[float], int, str]:
 def settings_key(args, full: int) -> dict:
     """What makes two runs of a fraction comparable: the region file and its content, the routes, the options."""
     return {"region": str(args.region), "region_sha256": _sha256(args.region), "full_routes": full,
-            "set": list(args.set), "workers_per_item": args.workers_per_item, "stop_after": args.stop_after}
+            "set": list(args.set), "workers_per_item": args.workers_per_item, "stop_after": args.stop_after,
+            **({"scheduler": args.scheduler} if args.scheduler else {})}  # absent without: older runs still match
 
 
 def _sha256(path: Path) -> str:
@@ -687,9 +711,31 @@ def _sha256(path: Path) -> str:
 def resumable(args, full: int) -> dict[float, dict]:
     """The fractions of ``<out>/summary.json`` that finished under the same settings (``--resume``)."""
     old = _read_json(args.out / "summary.json")
-    if old.get("settings") != settings_key(args, full):
+    if _comparable(old.get("settings", {})) != _comparable(settings_key(args, full)):
         return {}
     return {r["fraction"]: r for r in old.get("fractions", []) if not r["failed"]}
+
+
+def _comparable(settings: dict) -> dict:
+    """``settings`` without the region file's path, which differs by checkout (its SHA-256 stays)."""
+    return {k: v for k, v in settings.items() if k != "region"}
+
+
+def merged_runs(args, full: int) -> dict[float, dict]:
+    """The finished fractions of each ``--merge DIR``; a run under other settings is an error."""
+    mine = _comparable(settings_key(args, full))
+    out: dict[float, dict] = {}
+    for d in args.merge:
+        old = _read_json(d / "summary.json")
+        theirs = _comparable(old.get("settings", {}))
+        if theirs != mine:
+            msg = (f"--merge {str(d)!r}: its summary.json was not run with this region file and these options "
+                   f"({theirs or 'no summary'} against {mine}); merge only runs of the same settings")
+            raise HarnessError(msg)
+        for r in old.get("fractions", []):
+            if not r["failed"]:
+                out.setdefault(r["fraction"], {**r, "merged_from": str(d)})
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -703,20 +749,26 @@ def main(argv: list[str] | None = None) -> int:
         fractions, full, name = check_args(args)
         args.out.mkdir(parents=True, exist_ok=True)
         kept = resumable(args, full) if args.resume else {}
+        merged = merged_runs(args, full)
         results = []
+
+        def tables() -> Path:  # this run's fractions and the merged ones it did not run, in order
+            extra = [r for f, r in merged.items() if f not in fractions]
+            return write_results(args, sorted(results + extra, key=lambda r: r["fraction"]), full)
+
         print(f"paper-scale build of {name}: {full:,} routes at fractions {fractions} -> {args.out}", flush=True)
         for f in fractions:
             if f in kept:
                 print(f"[{f:g}] kept from {args.out / 'summary.json'} (--resume): "
                       f"{kept[f]['total_wall_s']:,.1f} s wall", flush=True)
                 results.append(kept[f])
-                md = write_results(args, results, full)
+                md = tables()
                 continue
             r = run_fraction(args, f, max(1, round(f * full)), name)
             results.append(r)
             print(f"[{f:g}] total {r['total_wall_s']:,.1f} s wall, {r['total_cpu_s']:,.1f} s CPU"
                   + (f"; stopped at {r['failed']}" if r["failed"] else ""), flush=True)
-            md = write_results(args, results, full)  # after every fraction: an interrupted run keeps its tables
+            md = tables()  # after every fraction: an interrupted run keeps its tables
     except (HarnessError, Talk2NavError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -16,6 +16,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -26,6 +27,9 @@ from navigation import memory
 from navigation.env import actions_for_path
 
 from ._export_inputs import Inputs, pseudonymise
+
+if TYPE_CHECKING:
+    from .compute import Cluster
 
 try:
     import orjson
@@ -196,8 +200,8 @@ def render_memory_chunk(jobs: list[MemoryJob]) -> list[list[tuple[dict, list[tup
     """Render the memory images of a chunk of routes: per route, what :func:`_route_memory` returns.
 
     A pure function of its jobs that returns encoded PNG bytes and writes
-    nothing, so a chunk can be rendered anywhere (a pool worker here; another
-    executor later) and written in route order by the caller.
+    nothing, so a chunk can be rendered anywhere (a pool worker here, a Dask
+    worker with ``--scheduler``) and written by the caller.
     """
     return [_route_memory(j) for j in jobs]
 
@@ -213,7 +217,8 @@ MEMORY_CHUNK_ROUTES = 64
 
 
 def write_memory_images(records: list[dict], out: Path, *, steps: bool, workers: int | None = None,
-                        digests: dict[str, str] | None = None, pool_min_routes: int = 200) -> int:
+                        digests: dict[str, str] | None = None, pool_min_routes: int = 200,
+                        cluster: Cluster | None = None) -> int:
     """Render each route's memory image at every sub-route end (and per step); fill ``record["memory"]``.
 
     Routes are rendered in chunks of :data:`MEMORY_CHUNK_ROUTES`
@@ -223,6 +228,13 @@ def write_memory_images(records: list[dict], out: Path, *, steps: bool, workers:
     depend on the pool and only a few chunks' images are held at once. The
     SHA-256 of each written file goes into ``digests`` (relative path -> hex)
     for the checksums.
+
+    With ``cluster`` (an open :class:`~pipeline.compute.Cluster`) the chunks
+    are rendered on its Dask workers instead, whatever ``workers`` says: each
+    task carries its routes' coordinates and sub-routes and returns their PNG
+    bytes, which are written here as they come back (in any order: every
+    route's files and entries are its own), so the files, the digests and the
+    records are those of a local run.
     """
     first: dict[str, dict] = {}
     for rec in records:
@@ -244,7 +256,10 @@ def write_memory_images(records: list[dict], out: Path, *, steps: bool, workers:
                         digests[rel] = hashlib.sha256(data).hexdigest()
                     n += 1
 
-    if workers > 1 and len(jobs) >= pool_min_routes:  # below that, starting a pool costs more than it saves
+    if cluster is not None:
+        for i, results in cluster.map_chunks(render_memory_chunk, batches, name="memory"):
+            write(batches[i], results)
+    elif workers > 1 and len(jobs) >= pool_min_routes:  # below that, starting a pool costs more than it saves
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
         with ctx.Pool(workers) as pool:
             for batch, results in zip(batches, pool.imap(render_memory_chunk, batches)):

@@ -51,9 +51,14 @@ log = logging.getLogger(__name__)
 ENV_VAR = "DASK_SCHEDULER_ADDRESS"
 #: Loggers that narrate a cluster's life at INFO.
 QUIET_LOGGERS = ("distributed", "tornado", "bokeh")
-#: Dask settings for the ``local:N`` workers: no statistical profiler (it samples every thread's stack every
-#: 10 ms: 7 to 11 % of a render worker's CPU, docs/CLUSTER.md). Remote workers take ``DASK_*`` variables.
-LOCAL_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False}
+#: Dask settings for the ``local:N`` workers (remote workers take the same as ``DASK_*`` variables, docs/CLUSTER.md):
+#:
+#: - no statistical profiler (it samples every thread's stack every 10 ms: 7 to 11 % of a render worker's CPU);
+#: - no ``MALLOC_TRIM_THRESHOLD_=65536`` in the workers' environment (the nanny's default). Setting it turns off
+#:   glibc's adaptive mmap threshold, so every array over 128 KiB is mapped afresh and page-faulted in: a
+#:   1024 x 512 rendered node took 4,100 page faults and 16 ms (19 %) more CPU with it than without (150 faults).
+LOCAL_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False,
+                        "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 #: Chunks in flight per worker thread: enough to keep every worker busy while the client writes.
 WINDOW_PER_THREAD = 3
 

@@ -72,6 +72,7 @@ from ._export_records import (
     write_parquet_table,
 )
 from .artifacts import SPLITS, TOUCHDOWN_SPLITS
+from .compute import Cluster, Scheduler, connected
 from .config import check_url
 
 __all__ = [
@@ -121,6 +122,8 @@ class ExportOptions:
     progress: bool = True
     #: Where the release is published (Croissant's ``url``, the dataset card's link).
     url: str | None = None
+    #: A Dask scheduler (or an open cluster) to render the memory images on, else this machine's pool.
+    scheduler: Scheduler | Cluster | None = None
 
 
 @dataclass
@@ -185,8 +188,10 @@ def build_records(ctx: ExportContext) -> dict:
 
 
 def write_memory(ctx: ExportContext) -> dict:
-    """Render the memory images (``memory/``) and fill each record's ``memory``."""
-    ctx.n_memory = write_memory_images(ctx.records, ctx.tmp, steps=ctx.cfg.memory_steps, digests=ctx.digests)
+    """Render the memory images (``memory/``) and fill each record's ``memory`` (on a Dask cluster if given)."""
+    with connected(ctx.opts.scheduler) as cluster:
+        ctx.n_memory = write_memory_images(ctx.records, ctx.tmp, steps=ctx.cfg.memory_steps, digests=ctx.digests,
+                                           cluster=cluster)
     return {"memory_images": ctx.n_memory}
 
 
@@ -426,9 +431,11 @@ def export_release(region_dir: str | os.PathLike, out_dir: str | os.PathLike, **
     """Export the release of ``region_dir`` into ``out_dir``; return a summary.
 
     ``options`` are the fields of :class:`ExportOptions`: ``region`` (required),
-    ``version``, ``allow_unreviewed``, ``config``, ``copy_images``, ``progress``
-    and ``url`` (where the release is published: Croissant's ``url``, the
-    dataset card's link).
+    ``version``, ``allow_unreviewed``, ``config``, ``copy_images``, ``progress``,
+    ``url`` (where the release is published: Croissant's ``url``, the
+    dataset card's link) and ``scheduler`` (a Dask address or an open cluster,
+    pipeline/compute.py: the memory images are rendered on its workers, with
+    the same bytes).
     """
     opts = ExportOptions(**options)
     # The export holds ~10^7 small objects (records, sub-routes) that live to the

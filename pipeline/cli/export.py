@@ -1,4 +1,8 @@
-"""``python -m pipeline export``: write the versioned dataset release (:mod:`pipeline.export`)."""
+"""``python -m pipeline export``: write the versioned dataset release (:mod:`pipeline.export`).
+
+``--scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``, or the region's ``[compute]
+scheduler``) renders the memory images on a Dask cluster (docs/CLUSTER.md).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ import re
 from pathlib import Path
 
 from core.errors import ConfigError
+from pipeline.compute import add_scheduler_argument
 from pipeline.config import check_url, dataclass_from_section, load_region, release_config
 
 #: What a release version may be (it names a folder).
@@ -28,11 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--url", default=None,
                         help="the release's web page, an absolute http(s) URL, for croissant.json and the dataset card "
                              "(default: [release] url)")
+    add_scheduler_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Export the region's release with its ``[export]`` settings and the command line's overrides; log a summary."""
     from pipeline import export
+    from pipeline.compute import resolve_scheduler
 
     region = load_region(args.region)
     url = check_url(args.url, where="--url") if args.url is not None else (release_config(region).url or None)
@@ -51,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or region.out_dir / "release" / version
     res = export.export_release(region.out_dir, out, region=region.name, version=version,
                                 allow_unreviewed=args.allow_unreviewed, config=cfg,
-                                copy_images=False if args.no_images else None, url=url)
+                                copy_images=False if args.no_images else None, url=url,
+                                scheduler=resolve_scheduler(args.scheduler, region))
     left = sum(res["left_out"].values())
     why = "; ".join(f"{k}: {v:,}" for k, v in sorted(res["left_out"].items()))
     export.log.info(

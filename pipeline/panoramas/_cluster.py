@@ -45,8 +45,10 @@ from .base import PanoRequest, PanosConfig
 from .environment import NodeJob
 from .registry import get_provider
 
-#: Nodes per task for the renderer: 0.1 to 0.4 s of work at 1024 x 512 against a few ms of Dask per task.
-RENDER_NODES_PER_TASK = 4
+#: Nodes per task for the renderer: 0.4 to 0.8 s of work at 1024 x 512. Each task costs about 10 ms of CPU on the
+#: client (its scheduler and receiving) and as much on the worker: 8 nodes a task took 2.8 ms of the client's CPU
+#: and 2 ms of the worker's beyond the rendering per node, against 5 and 4 ms with 4 (16: no better than 8).
+RENDER_NODES_PER_TASK = 8
 #: Concurrent fetches per task for the network providers (``[panos] workers`` sets it).
 NETWORK_NODES_PER_TASK = 16
 #: The graph folder's files the renderer's scene is built from (``Scene.from_graph_dir``).

@@ -1,7 +1,8 @@
 """The per-node stages on a real Dask cluster (pipeline/compute.py): the same bytes as the local run, faults, errors.
 
 One ``LocalCluster`` (2 worker processes, 1 thread each) serves the module; the
-region is the bundled Helsinki graph with two routes, rendered small.
+region is the bundled Helsinki graph with two routes, rendered small; the
+export's memory images are drawn for the session's synthetic release.
 """
 
 from __future__ import annotations
@@ -44,9 +45,15 @@ def _warm() -> None:
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A real cluster of two worker processes, one thread each, for the whole module."""
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                  silence_logs=40) as local, distributed.Client(local) as client:
+    """A real cluster of two worker processes, one thread each, for the whole module, set up as ``local:2`` is.
+
+    The test that kills a worker runs last of those that use it, so that no other waits for its replacement.
+    """
+    import dask
+
+    with dask.config.set(compute.LOCAL_CLUSTER_CONFIG), distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+            silence_logs=40) as local, distributed.Client(local) as client:
         workers = list(client.scheduler_info()["workers"])
         warming = [client.submit(_warm, workers=[w], pure=False) for w in workers]  # while the region is built here
         yield compute.Cluster.attach(client)
@@ -121,28 +128,6 @@ def _wait_for_journal(out: Path, thread: threading.Thread, lines: int) -> None:
         time.sleep(0.005)
 
 
-def test_a_worker_killed_mid_stage_loses_nothing_and_writes_nothing_twice(region, cluster):
-    root, graph_dir, routes_path, local = region
-    out = root / "panos-killed"
-    client = cluster.client
-    done: dict = {}
-    thread = _run_in_thread(done, graph_dir=graph_dir, routes_path=routes_path, out_dir=out, scheduler=cluster)
-    _wait_for_journal(out, thread, 1)
-    busy = {addr: keys for addr, keys in client.processing().items() if keys}
-    pids = client.run(os.getpid)
-    assert thread.is_alive() and busy, "the stage ended before the kill"
-    victim = pids[sorted(busy)[0]]
-    os.kill(victim, signal.SIGKILL)  # a worker with chunks in hand dies
-    thread.join(180)
-    assert not thread.is_alive() and "error" not in done, done.get("error")
-    # Every chunk made once more elsewhere: the same artifacts as the local run, each image journalled once.
-    _assert_same_run(out, local)
-    panos = [r["pano_id"] for r in _journal(out) if r["kind"] == "pano"]
-    assert len(panos) == len(set(panos)) == len(pd.read_parquet(out / "index.parquet"))
-    assert done["summary"]["written"] == len(panos)
-    assert victim not in client.run(os.getpid).values()
-
-
 @pytest.fixture(scope="module")
 def ranker_dir(region):
     """An untrained ranker (seeded): scoring needs a model, not a good one."""
@@ -204,6 +189,49 @@ def test_a_fetching_provider_on_the_cluster_gives_the_local_files(region, cluste
     _assert_same_run(tmp_path / "dask", tmp_path / "local", min_files=20)
 
 
+def test_the_export_s_memory_images_on_the_cluster_give_the_local_release(synthetic_export, cluster, tmp_path,
+                                                                           monkeypatch):
+    """The session's synthetic release (tests/conftest.py, exported locally) again, its memory images on the cluster."""
+    from pipeline import _export_records, export
+
+    local, summary, region = synthetic_export
+    monkeypatch.setattr(_export_records, "MEMORY_CHUNK_ROUTES", 3)  # several chunks: several tasks
+    tasks, received = cluster.tasks, cluster.bytes_received
+    out = tmp_path / "v1"
+    got = export.export_release(region, out, region="synth", version="v1", progress=False, scheduler=cluster)
+    assert got["memory_images"] == summary["memory_images"] > 0
+    assert cluster.tasks - tasks == -(-got["routes"] // 3) > 1  # every route's images were drawn by the workers
+    memory = [p for p in out.rglob("*.png") if "memory" in p.relative_to(out).parts]
+    assert len(memory) == got["memory_images"]
+    assert cluster.bytes_received - received >= sum(p.stat().st_size for p in memory)  # their bytes came back
+    # The release is the local one: every file, and every line of checksums.sha256 but the manifest's (created_at).
+    a, b = ((d / "checksums.sha256").read_text().splitlines() for d in (out, local))
+    assert len(a) == len(b) > len(memory)
+    assert [x.split("  ", 1)[1] for x, y in zip(a, b) if x != y] == ["manifest.json"]
+    assert [x.split("  ", 1)[1] for x in a] == [y.split("  ", 1)[1] for y in b]
+    m1, m2 = (json.loads((d / "manifest.json").read_text()) for d in (out, local))
+    assert {k for k in m1 if m1[k] != m2[k]} == {"created_at"}
+    fa, fb = _files(out), _files(local)
+    assert fa.keys() == fb.keys()
+    assert [k for k in fa if fa[k] != fb[k]] == ["checksums.sha256", "manifest.json"]
+
+
+def test_an_unreachable_scheduler_stops_the_export_with_one_line_and_no_release(synthetic_export, tmp_path, capsys,
+                                                                                 monkeypatch):
+    from pipeline import config
+    from pipeline.synthetic import write_region_config
+
+    region = synthetic_export.region
+    monkeypatch.setattr(config, "DATA_DIR", region.parent)
+    toml = write_region_config(tmp_path, region.name, "\n[compute]\nconnect_timeout_s = 1\n")
+    out = tmp_path / "release"
+    assert main(["-q", "export", "--region", str(toml), "--out", str(out), "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: Cannot reach the Dask scheduler at 'tcp://127.0.0.1:9' (from --scheduler)")
+    assert "\n" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [toml.name]  # no release, no temporary folder left
+
+
 def test_a_scheduler_lost_mid_stage_leaves_a_run_the_same_command_resumes(region, cluster, tmp_path):
     root, graph_dir, routes_path, local = region
     out = tmp_path / "panos"
@@ -233,6 +261,28 @@ def test_a_scheduler_lost_mid_stage_leaves_a_run_the_same_command_resumes(region
     counts = ("nodes", "found", "missing", "failed", "images", "panoramas", "environment", "settings", "fingerprint")
     got, want = (json.loads((d / "summary.json").read_text()) for d in (out, local))
     assert {k: got[k] for k in counts} == {k: want[k] for k in counts}
+
+
+def test_a_worker_killed_mid_stage_loses_nothing_and_writes_nothing_twice(region, cluster):
+    root, graph_dir, routes_path, local = region
+    out = root / "panos-killed"
+    client = cluster.client
+    done: dict = {}
+    thread = _run_in_thread(done, graph_dir=graph_dir, routes_path=routes_path, out_dir=out, scheduler=cluster)
+    _wait_for_journal(out, thread, 1)
+    busy = {addr: keys for addr, keys in client.processing().items() if keys}
+    pids = client.run(os.getpid)
+    assert thread.is_alive() and busy, "the stage ended before the kill"
+    victim = pids[sorted(busy)[0]]
+    os.kill(victim, signal.SIGKILL)  # a worker with chunks in hand dies
+    thread.join(180)
+    assert not thread.is_alive() and "error" not in done, done.get("error")
+    # Every chunk made once more elsewhere: the same artifacts as the local run, each image journalled once.
+    _assert_same_run(out, local)
+    panos = [r["pano_id"] for r in _journal(out) if r["kind"] == "pano"]
+    assert len(panos) == len(set(panos)) == len(pd.read_parquet(out / "index.parquet"))
+    assert done["summary"]["written"] == len(panos)
+    assert victim not in client.run(os.getpid).values()
 
 
 # --------------------------------------------------------------------------- settings and errors
