@@ -12,7 +12,7 @@ CFG      := data/regions/$(REGION).toml
 STAGE     = $(PY) -m pipeline
 
 .DEFAULT_GOAL := help
-.PHONY: help demo test lint install system-deps serve bench clean clean-region
+.PHONY: help demo test lint install system-deps serve bench clean clean-region agent
 
 # ------------------------------------------------ variables that change outputs
 #
@@ -43,7 +43,7 @@ STAGE     = $(PY) -m pipeline
 #   RELEASE_URL       export   the release's web page (default: the config's [release] url)
 #   VERSION           evaluate the release version to export and score (default v1;
 #                              it is in export's path, but eval/ is not)
-# SCHEDULER (panos, ranker, landmarks; not sticky, it changes no output): a Dask
+# SCHEDULER (panos, ranker, landmarks, export; not sticky, it changes no output): a Dask
 # scheduler address or local:N to run the work on (docs/CLUSTER.md).
 STAMPS := $(D)/.make
 # $(call neq,A,B): non-empty when the strings A and B differ.
@@ -105,7 +105,8 @@ PROJECT_PY := $(wildcard $(foreach p,$(PKGS),$(p)/*.py $(p)/*/*.py $(p)/*/*/*.py
 STAGE_MODULES := osm=pipeline.cli.osm graph=pipeline.cli.graph routes=pipeline.cli.routes \
 	panos=pipeline.cli.panos pairs=ranking.cli.pairs simulate_rank=ranking.cli.simulate \
 	ranker=ranking.cli.train landmarks=pipeline.cli.landmarks simulate_crowd=annotation_ui.simulated.__main__ \
-	app=annotation_ui.__main__ curate=pipeline.cli.curate export=pipeline.cli.export evaluate=navigation.cli.evaluate
+	app=annotation_ui.__main__ curate=pipeline.cli.curate export=pipeline.cli.export evaluate=navigation.cli.evaluate \
+	agent=navigation.cli.train
 $(DEPS_MK): $(PROJECT_PY) Makefile
 	@mkdir -p $(@D)
 	@$(DEPS_PY) pipeline/_deps.py $(STAGE_MODULES) > $@.tmp && mv -f $@.tmp $@
@@ -214,7 +215,7 @@ $(D)/curated/descriptions.jsonl: $(D)/crowd/descriptions.jsonl $(D)/graph/stats.
 # with ALLOW_UNREVIEWED=1; the datasheet and manifest record that.
 export: $(D)/release/$(VERSION)/checksums.sha256 ## write the versioned release (ALLOW_UNREVIEWED=1 to include pending reviews, RELEASE_URL=https://... its web page)
 $(D)/release/$(VERSION)/checksums.sha256: $(D)/curated/descriptions.jsonl $(D)/landmarks.jsonl $(D)/routes.jsonl $(D)/panos/summary.json $(D)/graph/stats.json $(CFG) $(STAMP_ALLOW_UNREVIEWED) $(STAMP_RELEASE_URL) $(call code,export) | $(VENV)/.installed
-	$(STAGE) export --region $(REGION) --version $(VERSION) $(if $(ALLOW_UNREVIEWED),--allow-unreviewed) $(if $(RELEASE_URL),--url $(RELEASE_URL))
+	$(STAGE) export --region $(REGION) --version $(VERSION) $(if $(ALLOW_UNREVIEWED),--allow-unreviewed) $(if $(RELEASE_URL),--url $(RELEASE_URL)) $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 
 # The random walk (20 walks per episode, every split: a walk learns nothing, so
 # all 12 demo routes count) and the shortest-path oracle, beside the paper's
@@ -223,6 +224,21 @@ evaluate: $(D)/eval/random.json ## score the random-walk and oracle baselines on
 $(D)/eval/random.json: $(D)/release/$(VERSION)/checksums.sha256 $(STAMP_VERSION) $(call code,evaluate) | $(VENV)/.installed
 	$(STAGE) evaluate --release $(D)/release/$(VERSION) --split all --baseline oracle --out $(D)/eval/oracle.json
 	$(STAGE) evaluate --release $(D)/release/$(VERSION) --split all --baseline random --repeats 20 --out $@
+
+# The learned agents of navigation/agents/ (seq2seq, and the paper's talk2nav), trained from scratch on the
+# release's training split with small settings (a few minutes on 2 cores; their paper-scale defaults are the
+# dataclasses of navigation/agents/config.py), rolled out on the test split and scored like the baselines:
+# agents/<agent>/ holds model.pt, config.json, metrics.json, curve.png, test.json (predictions), eval.json (+ .png).
+AGENTS := seq2seq talk2nav
+AGENT_ARGS_seq2seq  := --epochs 20 --set eval_every=10
+AGENT_ARGS_talk2nav := --epochs 3 --set eval_every=3 --set batch_size=32 --set lr=0.003 --set embed_dim=32 --set hidden_dim=64 \
+	--set lang_layers=1 --set lang_heads=2 --set match_heads=2 --set cnn_channels=8,16,16,32,16 --set image_hw=32x64 \
+	--set memory_px=40 --set memory_cnn_channels=8,16,16,16 --set pretext_epochs=3 --set pretext_pairs=256 --set match_epochs=5 --set lang_epochs=10
+agent: $(foreach a,$(AGENTS),$(D)/agents/$(a)/eval.json) ## train the seq2seq and talk2nav agents on the release (small settings), predict and score the test split
+$(D)/agents/%/eval.json: $(D)/release/$(VERSION)/checksums.sha256 $(STAMP_VERSION) $(call code,agent) | $(VENV)/.installed
+	$(PY) -m navigation train --release $(D)/release/$(VERSION) --agent $* --out $(D)/agents/$* $(AGENT_ARGS_$*) -q
+	$(PY) -m navigation predict --checkpoint $(D)/agents/$* --release $(D)/release/$(VERSION) --split test --out $(D)/agents/$*/test.json -q
+	$(PY) -m navigation evaluate --release $(D)/release/$(VERSION) --split test --predictions $(D)/agents/$*/test.json --out $@
 
 # --------------------------------------------------------------------- verbs
 

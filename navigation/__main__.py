@@ -1,4 +1,4 @@
-"""Command-line entry point: ``python -m navigation evaluate [options]``.
+"""Command-line entry point: ``python -m navigation evaluate|train|predict [options]``.
 
 The same command as ``python -m pipeline evaluate``, without the pipeline's install.
 """
@@ -9,7 +9,7 @@ import argparse
 import logging
 import sys
 
-from .cli import evaluate
+from .cli import evaluate, predict, train
 from .errors import NavigationError
 
 #: Libraries that log their own timings at INFO; the CLI keeps them to warnings.
@@ -18,13 +18,18 @@ NOISY_LOGGERS = ("numba", "matplotlib", "PIL", "fontTools")
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m navigation",
-                                     description="Score navigation predictions (or a baseline) on a Talk2Nav release.")
+                                     description="Score navigation predictions (or a baseline) on a Talk2Nav release; "
+                                                 "train an agent on one and predict with it.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="<command>", title="commands")
     p = sub.add_parser("evaluate", aliases=["eval"], help=evaluate.__doc__.splitlines()[0],
                        description=evaluate.__doc__.splitlines()[0])
     evaluate.add_arguments(p)
     p.set_defaults(_run=evaluate.run)
+    for mod, name in ((train, "train"), (predict, "predict")):
+        p = sub.add_parser(name, help=mod.__doc__.splitlines()[0], description=mod.__doc__.splitlines()[0])
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
     return parser
 
 
