@@ -152,11 +152,8 @@ def train_agent(release_dir: str | Path, agent: str, out: str | Path, *, device:
     if not records:
         msg = f"{str(rel.root)!r} has no training records at level {cfg.level!r}; export one with training routes."
         raise InputFileError(msg)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    module = AGENT_MODULES[agent]
     t0 = time.perf_counter()
-    inputs = Inputs(rel, cfg, progress=progress)
+    module, inputs = _agent_inputs(agent, cfg, rel, progress)
     vocab = Vocab.build(records)
     gen = _seed(cfg.seed)
     model = module.build(cfg, len(vocab), inputs).to(dev)
@@ -299,11 +296,8 @@ def predict(checkpoint: str | Path, release_dir: str | Path, split: str, out: st
     if not records:
         msg = f"{str(rel.root)!r} has no records in the {split} split; nothing to predict."
         raise InputFileError(msg)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    module = AGENT_MODULES[agent]
     t0 = time.perf_counter()
-    inputs = Inputs(rel, cfg, progress=progress)
+    module, inputs = _agent_inputs(agent, cfg, rel, progress)
     vocab = Vocab(state["vocab"][2:])
     model = module.build(cfg, len(vocab), inputs).to(dev)
     model.load_state_dict(state["state_dict"])
@@ -313,6 +307,15 @@ def predict(checkpoint: str | Path, release_dir: str | Path, split: str, out: st
     write_json(out, preds)
     return {"agent": agent, "episodes": len(preds), "seconds": time.perf_counter() - t0, "split": split,
             "out": str(out)}
+
+
+def _agent_inputs(agent: str, cfg, rel, progress: bool):
+    """Set torch's threads for ``cfg``; return the agent's module and the release's cached inputs."""
+    import torch
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    return AGENT_MODULES[agent], Inputs(rel, cfg, progress=progress)
 
 
 def _release_name(root: str) -> str:
