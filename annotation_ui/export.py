@@ -27,6 +27,9 @@ from .navigation import human_row
 
 log = logging.getLogger(__name__)
 
+#: Rows fetched from the database at a time: the export streams them into its files and never holds them all.
+YIELD_PER = 500
+
 
 def _iso(t) -> str | None:
     return t.isoformat().replace("+00:00", "Z") if t is not None else None
@@ -37,7 +40,7 @@ def judgement_records(s: Session, region: str | None = None):
          .join(Worker, Worker.id == Submission.worker_id).where(Submission.kind == "rank").order_by(Submission.id))
     if region:
         q = q.where(Item.region == region)
-    for sub, item, w in s.execute(q):
+    for sub, item, w in s.execute(q.execution_options(yield_per=YIELD_PER)):
         p = item.payload
         yield {"pair_id": item.key, "image_a": p.get("image_a"), "image_b": p.get("image_b"),
                "winner": sub.answer.get("winner"), "worker_id": w.external_id, "platform": w.platform,
@@ -52,7 +55,7 @@ def description_records(s: Session, region: str | None = None):
          .where(Submission.kind == "describe").order_by(Submission.id))
     if region:
         q = q.where(Item.region == region)
-    for sub, item, w, a in s.execute(q):
+    for sub, item, w, a in s.execute(q.execution_options(yield_per=YIELD_PER)):
         yield {"description_id": f"desc-{sub.assignment_id}", "assignment_id": sub.assignment_id,
                "route_id": item.key, "worker_id": w.external_id,
                "platform": "simulated" if sub.source == "simulated" else w.platform, "source": sub.source,
@@ -73,7 +76,7 @@ def draft_records(s: Session, region: str | None = None):
     q = sa.select(Draft).where(Draft.status == "drafted").order_by(Draft.id)
     if region:
         q = q.where(Draft.region == region)
-    for d in s.scalars(q):
+    for d in s.scalars(q.execution_options(yield_per=YIELD_PER)):
         yield {"description_id": f"draft-{d.id}", "assignment_id": None, "route_id": d.route_id,
                "worker_id": d.source, "platform": "llm", "source": "llm", "landmarks": list(d.landmarks or []),
                "directions": list(d.directions or []), "started_at": None, "submitted_at": _iso(d.created_at),
@@ -89,7 +92,7 @@ def follow_records(s: Session, region: str | None = None):
          .where(Submission.kind == "follow").order_by(Submission.id))
     if region:
         q = q.where(Item.region == region)
-    for sub, item, w, a in s.execute(q):
+    for sub, item, w, a in s.execute(q.execution_options(yield_per=YIELD_PER)):
         p, ans = item.payload, sub.answer or {}
         yield {"follow_id": f"follow-{sub.assignment_id}", "assignment_id": sub.assignment_id,
                "worker_id": w.external_id, "platform": "simulated" if sub.source == "simulated" else w.platform,
@@ -108,8 +111,9 @@ def follow_records(s: Session, region: str | None = None):
                "external_assignment_id": a.external_assignment_id}
 
 
-def follows_summary(records: list[dict]) -> dict:
+def follows_summary(records) -> dict:
     """The Human row (paper Table 3) of exported walks: per source and level, rejected walks left out."""
+    records = list(records)
     kept = [r for r in records if r["review"] != "rejected"]
     return {"rows": human_row(kept), "walks": len(records), "rejected_left_out": len(records) - len(kept),
             "paper_human_row": {"spl": 0.611, "ne_m": 124.5, "steps": 35.5},
@@ -123,37 +127,61 @@ class NothingToExport(ValueError):
 
 
 FILES = {"judgements": "judgements.jsonl", "descriptions": "descriptions.jsonl", "follows": "follows.jsonl"}
+_KINDS = {"judgements": "rank", "descriptions": "describe", "follows": "follow"}
 
 
-def _records(s: Session, region: str | None, include_drafts: bool = False) -> dict[str, list[dict]]:
-    recs = {"judgements": list(judgement_records(s, region)), "descriptions": list(description_records(s, region)),
-            "follows": list(follow_records(s, region))}
+def _counts(s: Session, region: str | None, include_drafts: bool) -> dict[str, int]:
+    """Count each kind's records; raise ``NothingToExport`` when there are none at all."""
+    counts = {}
+    for kind, sub_kind in _KINDS.items():
+        q = sa.select(sa.func.count()).select_from(Submission).join(Item, Item.id == Submission.item_id) \
+            .where(Submission.kind == sub_kind)
+        counts[kind] = s.scalar(q.where(Item.region == region) if region else q)
     if include_drafts:
-        recs["descriptions"] += list(draft_records(s, region))
-    s.rollback()
-    if not any(recs.values()):
+        q = sa.select(sa.func.count()).select_from(Draft).where(Draft.status == "drafted")
+        counts["descriptions"] += s.scalar(q.where(Draft.region == region) if region else q)
+    if not any(counts.values()):
+        s.rollback()
         where = f" of region {region!r}" if region else ""
         msg = (f"The database holds no judgements, descriptions or follows{where} yet, so nothing was exported "
                "and no file was written.")
         raise NothingToExport(msg)
-    return recs
+    return counts
+
+
+def _stream(s: Session, kind: str, region: str | None, include_drafts: bool):
+    """Yield ``kind``'s records in order (the drafts after the descriptions, with ``include_drafts``)."""
+    yield from {"judgements": judgement_records, "descriptions": description_records,
+                "follows": follow_records}[kind](s, region)
+    if kind == "descriptions" and include_drafts:
+        yield from draft_records(s, region)
 
 
 def _holds_data(path: Path) -> bool:
     return path.exists() and path.stat().st_size > 0
 
 
-def _write(out: Path, recs: dict[str, list[dict]], *, write_empty: bool) -> dict[str, int]:
-    """Write each kind's file; an empty kind is written only where no file with data is (or ``write_empty``)."""
-    counts: dict = {"skipped": []}
-    for kind, name in FILES.items():
-        counts[kind] = len(recs[kind])
-        if recs[kind] or write_empty or not _holds_data(out / name):
-            write_jsonl(out / name, recs[kind])
-        else:
-            counts["skipped"].append(name)
+def _write(out: Path, s: Session, region: str | None, include_drafts: bool, *, write_empty: bool) -> dict[str, int]:
+    """Stream each kind's file; an empty kind is written only where no file with data is (or ``write_empty``)."""
+    counts: dict = {**_counts(s, region, include_drafts), "skipped": []}
+    walks: list[dict] = []  # what the Human row averages of each walk, not its steps
+
+    def noted(recs):
+        for r in recs:
+            walks.append({"source": r["source"], "level": r["level"], "metrics": r["metrics"], "review": r["review"]})
+            yield r
+
+    try:
+        for kind, name in FILES.items():
+            if counts[kind] or write_empty or not _holds_data(out / name):
+                recs = _stream(s, kind, region, include_drafts)
+                counts[kind] = write_jsonl(out / name, noted(recs) if kind == "follows" else recs)
+            else:
+                counts["skipped"].append(name)
+    finally:
+        s.rollback()
     if "follows.jsonl" not in counts["skipped"]:
-        write_json(out / "follows_summary.json", follows_summary(recs["follows"]))
+        write_json(out / "follows_summary.json", follows_summary(walks))
     return counts
 
 
@@ -168,10 +196,10 @@ def export(s: Session, out_dir: str | Path, *, region: str | None = None, write_
     all, ``NothingToExport`` is raised before anything is created. With
     ``include_drafts`` the stored LLM drafts join the descriptions, as ``llm-only`` ones.
     """
-    recs = _records(s, region, include_drafts)
     out = Path(out_dir)
+    _counts(s, region, include_drafts)  # nothing at all: raise before the folder is made
     out.mkdir(parents=True, exist_ok=True)
-    counts = _write(out, recs, write_empty=write_empty)
+    counts = _write(out, s, region, include_drafts, write_empty=write_empty)
     log.info("Exported %s judgements, %s descriptions and %s follows to %s", f"{counts['judgements']:,}",
              f"{counts['descriptions']:,}", f"{counts['follows']:,}", out)
     return counts
@@ -179,13 +207,13 @@ def export(s: Session, out_dir: str | Path, *, region: str | None = None, write_
 
 def export_to_new_folder(s: Session, root: str | Path, *, region: str | None = None) -> tuple[Path, dict[str, int]]:
     """Export into a new folder ``root/<UTC time>`` (made whole, then renamed into place); return it and the counts."""
-    recs = _records(s, region)
+    _counts(s, region, False)  # nothing at all: raise before the folder is made
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     tmp = Path(tempfile.mkdtemp(prefix=f".{stamp}-", dir=root))
     try:
-        counts = _write(tmp, recs, write_empty=True)
+        counts = _write(tmp, s, region, False, write_empty=True)
         for n in range(1000):
             final = root / (stamp if n == 0 else f"{stamp}-{n}")
             try:

@@ -23,8 +23,8 @@ TRAIN_LEVELS = (1, 2, 3, 4, "all")
 
 
 @dataclass(frozen=True)
-class Seq2SeqConfig:
-    """R2R's sequence-to-sequence agent trained with student forcing (Anderson et al. 2018)."""
+class _Training:
+    """The settings every agent shares: which records, how actions are read, and the training loop."""
 
     #: Records trained on (``"all"``: levels 1-4 mixed, the paper's mixed set).
     level: int | str = "all"
@@ -32,8 +32,6 @@ class Seq2SeqConfig:
     mode: str = "relative"
     embed_dim: int = 64
     hidden_dim: int = 128
-    #: Width of the previous-action embedding.
-    action_dim: int = 16
     dropout: float = 0.1
     #: Append the 8 road sectors of the node (which of the 8 directions have a road) to the visual feature.
     road_mask: bool = True
@@ -60,11 +58,17 @@ class Seq2SeqConfig:
 
 
 @dataclass(frozen=True)
-class Talk2NavConfig:
+class Seq2SeqConfig(_Training):
+    """R2R's sequence-to-sequence agent trained with student forcing (Anderson et al. 2018)."""
+
+    #: Width of the previous-action embedding.
+    action_dim: int = 16
+
+
+@dataclass(frozen=True)
+class Talk2NavConfig(_Training):
     """The paper's agent (section 4); the defaults are the paper's settings."""
 
-    level: int | str = "all"
-    mode: str = "relative"
     #: Width of the token embeddings, the segment encoders, the visual and memory features (paper: 512).
     embed_dim: int = 512
     hidden_dim: int = 512
@@ -97,25 +101,15 @@ class Talk2NavConfig:
     use_memory: bool = True
     use_matching: bool = True
     use_segments: bool = True
-    road_mask: bool = True
     #: Local weights (nothing is downloaded): a Hugging Face BERT folder for the token classifier (needs the
     #: transformers package) and a torchvision-style ResNet state dict (torch.save) for the view features.
     text_weights: str = ""
     visual_weights: str = ""
-    dropout: float = 0.1
-    feedback: str = "sample"
     lr: float = 0.01
     epochs: int = 20
-    batch_size: int = 16
-    grad_clip: float = 5.0
-    eval_every: int = 5
-    max_tokens: int = 200
-    seed: int = 0
-    threads: int = 1
-    subset: int = 0
 
     def problems(self) -> list[str]:
-        out = _common_problems(self)
+        out = super().problems()
         if len(self.cnn_channels) != 5 or any(int(c) < 1 for c in self.cnn_channels):
             out.append(f"cnn_channels must be 5 positive filter counts, got {self.cnn_channels!r}")
         h, w = self.image_hw
