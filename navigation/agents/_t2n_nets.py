@@ -176,6 +176,7 @@ class ActionModule(nn.Module):
     def __init__(self, cfg: Talk2NavConfig):
         super().__init__()
         d, extra = cfg.embed_dim, (N_MOVES if cfg.road_mask else 0) + 1  # the road sectors, the distance walked
+        extra += controller_width(cfg) if cfg.recurrent_actions else 0  # the controller's LSTM state
         self.view_head = nn.Sequential(nn.Linear(2 * d + extra, cfg.hidden_dim), nn.ReLU(),
                                        nn.Linear(cfg.hidden_dim, N_MOVES))
         self.memory_head = nn.Sequential(nn.Linear(2 * d + extra, cfg.hidden_dim), nn.ReLU(),

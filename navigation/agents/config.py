@@ -101,6 +101,9 @@ class Talk2NavConfig(_Training):
     use_memory: bool = True
     use_matching: bool = True
     use_segments: bool = True
+    #: The action heads also read the controller's LSTM state (a recurrent action state, as seq2seq's decoder
+    #: has; the paper's heads are feed-forward, so off by default).
+    recurrent_actions: bool = False
     #: Local weights (nothing is downloaded): a Hugging Face BERT folder for the token classifier (needs the
     #: transformers package) and a torchvision-style ResNet state dict (torch.save) for the view features.
     text_weights: str = ""

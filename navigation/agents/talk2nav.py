@@ -489,6 +489,8 @@ def rollout(model: Talk2Nav, batch: dict, walks: Walks, inputs, *, cfg: Talk2Nav
         walked = torch.from_numpy(np.log1p((walks.path_m - mark_m) / 25.0).astype(np.float32)).to(device)
         halt, state = model.controller(scores.detach(), roads, walked, v, l_bar, mf, d_bar, state)
         extra = [roads, walked[:, None]] if cfg.road_mask else [walked[:, None]]
+        if cfg.recurrent_actions:
+            extra.append(state[0])  # the controller's hidden state: what the walk has seen since the start
         logp = model.action(torch.cat([v, l_bar, *extra], 1),
                             torch.cat([mf, d_bar, *extra], 1) if mf is not None else None, scores.detach())
         steps += int(active.sum())

@@ -117,3 +117,28 @@ def test_bad_talk2nav_settings_are_one_line(synthetic_release, tmp_path, capsys,
     err = capsys.readouterr().err.strip()
     assert wanted in err and len(err.splitlines()) == 1
     assert not (tmp_path / "r").exists()
+
+
+def test_recurrent_actions_feed_the_controllers_state_to_both_action_heads(synthetic_release, tmp_path):
+    """``recurrent_actions``: the heads read the controller's LSTM state too (wider inputs); it trains and predicts."""
+    import torch
+
+    from navigation.agents._t2n_nets import controller_width
+    from navigation.agents.config import make_config
+    from navigation.env import N_MOVES
+
+    brief = {**TINY, "lang_epochs": 1, "match_epochs": 1}
+    out = tmp_path / "recurrent"
+    assert main(["train", "--release", str(synthetic_release), "--agent", "talk2nav", "--out", str(out),
+                 "--device", "cpu", "--epochs", "1", "-q", "--set", "recurrent_actions=true", *_sets(brief)]) == 0
+    state = torch.load(out / "model.pt", weights_only=True)["state_dict"]
+    cfg = make_config("talk2nav", {k: str(v) for k, v in brief.items()})
+    plain = 2 * cfg.embed_dim + N_MOVES + 1  # view (or memory) and its segment, the road sectors, the distance
+    for head in ("view_head", "memory_head"):
+        assert state[f"action.{head}.0.weight"].shape[1] == plain + controller_width(cfg)
+    assert json.loads((out / "config.json").read_text())["recurrent_actions"] is True
+    preds = tmp_path / "preds.json"
+    assert main(["predict", "--checkpoint", str(out), "--release", str(synthetic_release), "--split", "test",
+                 "--out", str(preds), "--device", "cpu", "-q"]) == 0
+    report = evaluate_release(synthetic_release, split="test", predictions=preds, sweeps=False)
+    assert report["missing"]["count"] == 0 and report["levels"]["all"]["episodes"] > 0
