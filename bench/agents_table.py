@@ -13,7 +13,8 @@ navigation error and total steps per level (budget +30 %, threshold 100 m), the
 columns of the paper's Table 3 (4 landmarks: SPL, NE, steps), Table 5 (SPL per
 level) and Table 6 (the ablations: ``talk2nav-memory`` is talk2nav without memory,
 ``-matching`` without the matching modules, ``-segments`` without the language
-segmentation). ``random`` is the evaluator's random walk on the same records.
+segmentation). ``random`` is the evaluator's random walk on the same records, ``always-ahead`` the policy
+that always goes straight on (the bar above the majority action).
 Every module is trained from scratch, and the release's text is the simulated
 crowd's. Writes ``table.json`` and ``table.md`` into ``--out`` (a scratch
 folder; never inside the release) and one run folder per agent.
@@ -102,6 +103,23 @@ def run_random(rel, records, seed: int) -> dict:
     return {"name": "random", "levels": score(graph, records, preds)}
 
 
+def run_ahead(rel, records) -> dict:
+    """The policy that always goes straight on until the budget ends: the bar an agent that learnt only the
+    majority action ("ahead") reaches, and the one a learned agent must clear to show it reads the instruction."""
+    import numpy as np
+
+    from navigation.agents.episodes import Walks
+    from navigation.agents.train import EXTRA
+    from navigation.env import GraphEnv
+    from navigation.graph import Graph
+
+    graph = Graph.read(rel.root)
+    walks = Walks(GraphEnv(graph, mode="relative", no_road="nearest"), records, extra=EXTRA, distances={})
+    while not walks.done.all():
+        walks.step(np.zeros(len(walks), dtype=np.int64))
+    return {"name": "always-ahead", "levels": score(graph, records, walks.predictions())}
+
+
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.2f}"
 
@@ -125,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--release", type=Path, required=True)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out" / "agents_table")
-    ap.add_argument("--agents", nargs="+", default=["random", "seq2seq", "talk2nav", *ABLATION])
+    ap.add_argument("--agents", nargs="+", default=["random", "always-ahead", "seq2seq", "talk2nav", *ABLATION])
     ap.add_argument("--train-records", type=int, default=2000)
     ap.add_argument("--test-per-level", type=int, default=100)
     ap.add_argument("--epochs", type=int, default=10)
@@ -141,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     records = test_records(rel, args.test_per_level, args.seed)
     rows = []
     for name in args.agents:
-        rows.append(run_random(rel, records, args.seed) if name == "random" else run_agent(name, rel, records, args))
+        rows.append(run_random(rel, records, args.seed) if name == "random" else run_ahead(rel, records)
+                    if name == "always-ahead" else run_agent(name, rel, records, args))
         print(json.dumps(rows[-1]), flush=True)
     meta = {"release": str(args.release), "train_records": args.train_records, "test_per_level": args.test_per_level,
             "test_records": len(records), "epochs": args.epochs, "seed": args.seed, "device": args.device,
