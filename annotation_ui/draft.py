@@ -56,16 +56,10 @@ def source_of(model: str) -> str:
 
 
 # -- edit distance ---------------------------------------------------------------------
-try:  # rapidfuzz's C implementation when it is installed; the DP below gives the same numbers
-    from rapidfuzz.distance import Levenshtein as _rf_levenshtein
-except ImportError:  # pragma: no cover - depends on the environment
-    _rf_levenshtein = None
 
 
 def levenshtein(a: str, b: str) -> int:
     """The character-level Levenshtein distance (insertions, deletions, substitutions, each 1)."""
-    if _rf_levenshtein is not None:
-        return int(_rf_levenshtein.distance(a, b))
     # A common prefix and suffix cost nothing (a verified draft is mostly kept): trim them, then the DP.
     i = 0
     while i < len(a) and i < len(b) and a[i] == b[i]:

@@ -14,7 +14,6 @@ import json
 import math
 import os
 import re
-import threading
 from pathlib import Path
 
 import pandas as pd
@@ -341,28 +340,48 @@ def publish_follows(app, workers: int = 2) -> None:
 
 @contextlib.contextmanager
 def live_server(app):
-    """Serve ``app`` on a free local port in a thread (werkzeug, as ``serve`` does); yield its base URL."""
-    from werkzeug.serving import make_server
+    """Serve ``app`` on a free local port in a thread (the simulated crowd's ``local_server``); yield its base URL.
 
-    srv = make_server("127.0.0.1", 0, app, threaded=True)
-    t = threading.Thread(target=srv.serve_forever, daemon=True)
-    t.start()
+    Its database engine is disposed afterwards, so no test leaves a pooled connection open.
+    """
+    from annotation_ui.simulated.serving import local_server
+
     try:
-        yield f"http://127.0.0.1:{srv.server_port}"
+        with local_server(app) as base:
+            yield base
     finally:
-        srv.shutdown()
-        t.join(5)
-        srv.server_close()
         app.extensions["t2n_db"]["engine"].dispose()
+
+
+def textbook_levenshtein(a: str, b: str) -> int:
+    """The textbook Levenshtein DP (full table), for checking ``annotation_ui.draft.levenshtein``."""
+    d = [[i + j if i * j == 0 else 0 for j in range(len(b) + 1)] for i in range(len(a) + 1)]
+    for i in range(1, len(a) + 1):
+        for j in range(1, len(b) + 1):
+            d[i][j] = min(d[i - 1][j] + 1, d[i][j - 1] + 1, d[i - 1][j - 1] + (a[i - 1] != b[j - 1]))
+    return d[-1][-1]
+
+
+#: Debian's Chromium, which the browser tests drive (``playwright install`` cannot download browsers here).
+CHROMIUM = "/usr/bin/chromium"
+
+
+def browser_marks() -> list:
+    """The ``pytestmark`` of a browser test module: marked ``browser``, and skipped, saying why, without Chromium."""
+    marks = [pytest.mark.browser]
+    if not Path(CHROMIUM).exists():
+        marks.append(pytest.mark.skip(reason=f"{CHROMIUM} is missing; install it with `apt-get install -y chromium` "
+                                             "to run the browser tests"))
+    return marks
 
 
 @contextlib.contextmanager
 def headless_chromium():
-    """Yield Debian's chromium (``/usr/bin/chromium``) driven by Playwright, headless and sandbox-free."""
+    """Yield Debian's chromium (``CHROMIUM``) driven by Playwright, headless and sandbox-free."""
     from playwright import sync_api
 
     with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=[
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
             "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
             "--disable-sync", "--no-first-run"])
         try:

@@ -15,7 +15,17 @@ import re
 
 import pytest
 import sqlalchemy as sa
-from app_helpers import DB_PARAMS, PASSWORD, REGION, claim, db_url_for, make_app, qualified_worker, route_form
+from app_helpers import (
+    DB_PARAMS,
+    PASSWORD,
+    REGION,
+    claim,
+    db_url_for,
+    make_app,
+    qualified_worker,
+    route_form,
+    textbook_levenshtein,
+)
 from test_draft_fake import GOOD_DIRECTION, GOOD_LANDMARK, FakeLLM
 
 from annotation_ui import db
@@ -179,15 +189,6 @@ def test_retry_after_takes_seconds_or_a_date_and_is_capped():
         completions_url("127.0.0.1:8000/v1")
 
 
-def _levenshtein(a: str, b: str) -> int:
-    """The textbook DP, for checking ``draft.levenshtein``."""
-    d = [[i + j if i * j == 0 else 0 for j in range(len(b) + 1)] for i in range(len(a) + 1)]
-    for i in range(1, len(a) + 1):
-        for j in range(1, len(b) + 1):
-            d[i][j] = min(d[i - 1][j] + 1, d[i][j - 1] + 1, d[i - 1][j - 1] + (a[i - 1] != b[j - 1]))
-    return d[-1][-1]
-
-
 def test_levenshtein_matches_the_textbook_dp():
     import random
 
@@ -195,7 +196,7 @@ def test_levenshtein_matches_the_textbook_dp():
     for _ in range(300):
         a = "".join(rng.choice("abcé ") for _ in range(rng.randint(0, 25)))
         b = "".join(rng.choice("abcé ") for _ in range(rng.randint(0, 25)))
-        assert dr.levenshtein(a, b) == _levenshtein(a, b)
+        assert dr.levenshtein(a, b) == textbook_levenshtein(a, b)
     assert dr.levenshtein("kitten", "sitting") == 3
 
 
@@ -339,7 +340,7 @@ def test_verify_mode_fills_the_boxes_and_records_the_edit_distance(tmp_path, app
     assert r.status_code == 303, r.get_data(as_text=True)
     sub = _sub(app, path)
     assert sub.answer["draft_id"] == ids[rid] and sub.answer["draft_source"] == "llm:fake-vlm"
-    assert sub.answer["edit_distance"] == _levenshtein(old, edited) == 6  # "striped" -> "blue"
+    assert sub.answer["edit_distance"] == textbook_levenshtein(old, edited) == 6  # "striped" -> "blue"
     assert sub.answer["landmarks"][1] == edited
     assert sub.signals["llm_unedited"] is False and sub.signals["few_keystrokes"] is False
     # The second route: submitted as drafted, flagged as an unedited draft.

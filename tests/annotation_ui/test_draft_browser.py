@@ -11,27 +11,23 @@ from pathlib import Path
 
 import pytest
 import sqlalchemy as sa
-from app_helpers import headless_chromium, invite_token, live_server, make_app, qualify_directly
+from app_helpers import (
+    browser_marks,
+    headless_chromium,
+    invite_token,
+    live_server,
+    make_app,
+    qualify_directly,
+    textbook_levenshtein,
+)
 
-CHROMIUM = "/usr/bin/chromium"
 SHOTS = Path(__file__).resolve().parents[1] / "artifacts" / "ui"
 
-pytestmark = [pytest.mark.browser]
-if not Path(CHROMIUM).exists():
-    pytestmark.append(pytest.mark.skip(reason=f"{CHROMIUM} is missing; install it with "
-                                              "`apt-get install -y chromium` to run the browser tests"))
+pytestmark = browser_marks()
 sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright Python package is not installed")
 
 LANDMARKS = [f"A green kiosk with a striped awning at corner {k}" for k in range(1, 5)]
 DIRECTIONS = [f"Walk straight on and turn right after block {k}" for k in range(1, 5)]
-
-
-def _levenshtein(a: str, b: str) -> int:
-    d = [[i + j if i * j == 0 else 0 for j in range(len(b) + 1)] for i in range(len(a) + 1)]
-    for i in range(1, len(a) + 1):
-        for j in range(1, len(b) + 1):
-            d[i][j] = min(d[i - 1][j] + 1, d[i][j - 1] + 1, d[i - 1][j - 1] + (a[i - 1] != b[j - 1]))
-    return d[-1][-1]
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +105,6 @@ def test_verify_mode_task_prefilled_edited_and_measured(verify_live, browser):
         assert d.item_id == sub.item_id and sub.answer["draft_source"] == "llm:fake-vlm"
         assert sub.answer["landmarks"][1] == edited
         assert sub.answer["landmarks"][0] == LANDMARKS[0] and sub.answer["directions"] == DIRECTIONS
-        assert sub.answer["edit_distance"] == _levenshtein(LANDMARKS[1], edited) > 0
+        assert sub.answer["edit_distance"] == textbook_levenshtein(LANDMARKS[1], edited) > 0
         assert sub.signals["llm_unedited"] is False and sub.keystrokes >= len("blue awning and a bench at corner 2")
         s.rollback()

@@ -17,6 +17,7 @@ import sqlalchemy as sa
 from app_helpers import (
     PASSWORD,
     PAYLOADS,
+    browser_marks,
     count,
     headless_chromium,
     invite_token,
@@ -25,13 +26,9 @@ from app_helpers import (
     qualify_directly,
 )
 
-CHROMIUM = "/usr/bin/chromium"
 SHOTS = Path(__file__).resolve().parents[1] / "artifacts" / "ui"
 
-pytestmark = [pytest.mark.browser]
-if not Path(CHROMIUM).exists():
-    pytestmark.append(pytest.mark.skip(reason=f"{CHROMIUM} is missing; install it with "
-                                              "`apt-get install -y chromium` to run the browser tests"))
+pytestmark = browser_marks()
 sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright Python package is not installed")
 
 
