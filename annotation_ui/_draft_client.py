@@ -14,13 +14,14 @@ session's headers: it is never logged, stored or put in an error message.
 from __future__ import annotations
 
 import datetime as dt
-import email.utils
 import logging
 import time
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
 import requests
+
+from core.retry import retry_after_s as core_retry_after_s
 
 log = logging.getLogger(__name__)
 
@@ -68,20 +69,9 @@ def completions_url(endpoint: str) -> str:
 
 
 def retry_after_s(value: str | None, *, now: dt.datetime | None = None) -> float | None:
-    """The wait a ``Retry-After`` header asks for, in seconds (delay-seconds or an HTTP date); None when absent."""
-    if not value:
-        return None
-    value = value.strip()
-    if value.isdigit():
-        return min(float(value), MAX_RETRY_AFTER_S)
-    try:
-        when = email.utils.parsedate_to_datetime(value)
-    except (TypeError, ValueError):
-        return None
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=dt.timezone.utc)
-    now = now or dt.datetime.now(dt.timezone.utc)
-    return min(max(0.0, (when - now).total_seconds()), MAX_RETRY_AFTER_S)
+    """The wait a ``Retry-After`` header asks for (``core.retry``), cut to ``MAX_RETRY_AFTER_S``; None when absent."""
+    wait = core_retry_after_s(value, now=now)
+    return None if wait is None else min(wait, MAX_RETRY_AFTER_S)
 
 
 def _int(x) -> int:
